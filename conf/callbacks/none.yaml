@@ -1,0 +1,1 @@
+# no callbacks (checkpointing off): for quick debugging runs only

@@ -1,0 +1,27 @@
+# Entry point config of `tvae-train`: one group per concern, composed below.
+defaults:
+  - data: sim
+  - model: tvae
+  - callbacks: default
+  - logger: mlflow
+  - trainer: default
+  - paths: default
+  - hydra: default
+  - _self_
+  - experiment: null
+  - hparams_search: null
+  - debug: null
+
+task_name: train
+# readable MLflow run name; null = "<model>-<data>-<date>-<time>"
+run_name: null
+tags: {}
+seed: 42
+# resume training from a checkpoint (e.g. .../checkpoints/last.ckpt); see README
+ckpt_path: null
+# the value `main` returns (what sweeps optimise): best value of the checkpoint monitor
+optimized_metric: ${callbacks.model_checkpoint.monitor}
+# evaluate the best checkpoint on the test set and log prediction plots after training
+test: true
+# number of test flights drawn in the logged prediction figure
+plot_flights: 3

@@ -1,0 +1,189 @@
+"""Lightning DataModules over sets of flights: the batching shared by simulated and real data."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Sequence
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, IterableDataset
+
+from datamodules.flights import Flight, GridFlights, position_stats
+from datamodules.simulator import BallSimulator
+from datamodules.windows import Augmentation, WindowSampler
+
+
+class _RandomWindows(IterableDataset):
+    """One epoch of freshly sampled training batches, seeded by (seed, epoch) for reproducibility."""
+
+    def __init__(
+        self, sampler: WindowSampler, n_batches: int, batch_size: int, seed: int,
+        epoch: Callable[[], int],
+    ) -> None:
+        self.sampler, self.n_batches, self.batch_size = sampler, n_batches, batch_size
+        self.seed, self.epoch = seed, epoch
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        gen = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch())
+        n_flights = len(self.sampler.flights)
+        for _ in range(self.n_batches):
+            idx = torch.randint(n_flights, (self.batch_size,), generator=gen)
+            yield self.sampler.sample(idx, gen)
+
+    def __len__(self) -> int:
+        return self.n_batches
+
+
+class _FixedBatch(Dataset):
+    """Rows of a precomputed batch dict, so evaluation sees the same windows every epoch."""
+
+    def __init__(self, batch: dict[str, torch.Tensor]) -> None:
+        self.batch = batch
+
+    def __len__(self) -> int:
+        return len(self.batch["cut"])
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {k: v[i] for k, v in self.batch.items()}
+
+
+class FlightDataModule(L.LightningDataModule):
+    """Splits flights into train / validation / test and serves windows of the horizon.
+
+    Subclasses provide `name` and `load_flights()`. Validation is `val_fraction` of the training
+    flights, chosen by `seed`; its windows start at the flight's beginning and are cut at seeded
+    random points, the same every epoch. Test windows start at the beginning and are uncut.
+    """
+
+    name = "flights"
+
+    def __init__(
+        self,
+        horizon: float = 1.2,
+        rate_hz: float = 180.0,
+        batch_size: int = 128,
+        windows_per_epoch: int = 4096,
+        val_fraction: float = 0.1,
+        missing_rate: float = 0.0,
+        outlier_rate: float = 0.0,
+        rotation_deg: float = 0.0,
+        translation: Sequence[float] = (),
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        if not horizon > 0 or not rate_hz > 0:
+            raise ValueError(f"horizon and rate_hz must be > 0, got {horizon}, {rate_hz}")
+        if batch_size < 1 or windows_per_epoch < batch_size:
+            raise ValueError(
+                f"need batch_size >= 1 and windows_per_epoch >= batch_size, got {batch_size}, "
+                f"{windows_per_epoch}"
+            )
+        if not 0.0 < val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
+        self.dt = 1.0 / rate_hz
+        self.n_steps = int(round(horizon * rate_hz))
+        self.batch_size = batch_size
+        self.n_batches = windows_per_epoch // batch_size
+        self.val_fraction = val_fraction
+        self.seed = seed
+        self.aug_args = dict(
+            missing_rate=float(missing_rate), outlier_rate=float(outlier_rate),
+            rotation_deg=float(rotation_deg), translation=tuple(float(t) for t in translation),
+        )
+        # Augmentation checks its ranges now, so a bad config fails before any data is made.
+        Augmentation(**self.aug_args)
+        self.train_flights: list[Flight] = []
+        self.val_flights: list[Flight] = []
+        self.test_flights: list[Flight] = []
+
+    def load_flights(self) -> tuple[list[Flight], list[Flight]]:
+        """(training flights incl. validation, test flights)."""
+        raise NotImplementedError
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_flights:
+            return
+        train_val, test = self.load_flights()
+        n_val = max(1, int(round(self.val_fraction * len(train_val))))
+        if len(train_val) - n_val < 1 or not test:
+            raise ValueError(
+                f"{self.name}: need at least 2 training flights and 1 test flight, got "
+                f"{len(train_val)} and {len(test)}"
+            )
+        dims = {f.dim for f in train_val + test}
+        if len(dims) != 1:
+            raise ValueError(f"{self.name}: flights have different dimensions {sorted(dims)}")
+        order = np.random.default_rng(self.seed).permutation(len(train_val))
+        self.val_flights = [train_val[i] for i in order[:n_val]]
+        self.train_flights = [train_val[i] for i in order[n_val:]]
+        self.test_flights = test
+        self.stats = position_stats(self.train_flights)
+        aug = Augmentation(
+            **self.aug_args,
+            outlier_low=tuple(self.stats["min"].tolist()),
+            outlier_high=tuple(self.stats["max"].tolist()),
+        )
+        self.train_sampler = self._sampler(self.train_flights, aug)
+        gen = torch.Generator().manual_seed(self.seed)
+        val = self._sampler(self.val_flights, Augmentation())
+        self.val_batch = val.sample(torch.arange(len(val.flights)), gen, random_start=False,
+                                    augment=False)
+        test_sampler = self._sampler(self.test_flights, Augmentation())
+        self.test_batch = test_sampler.sample(torch.arange(len(test_sampler.flights)), gen,
+                                              random_start=False, cut=0, augment=False)
+
+    def _sampler(self, flights: list[Flight], aug: Augmentation) -> WindowSampler:
+        return WindowSampler(GridFlights.from_flights(flights, self.dt, self.n_steps),
+                             self.n_steps, aug)
+
+    @property
+    def dim(self) -> int:
+        return self.train_flights[0].dim
+
+    def model_kwargs(self) -> dict:
+        """What a model needs to know about the data (primitives, saved in its checkpoint)."""
+        return {
+            "n_steps": self.n_steps,
+            "dim": self.dim,
+            "dt": self.dt,
+            "loc": self.stats["mean"].tolist(),
+            "scale": self.stats["std"].tolist(),
+        }
+
+    def _epoch(self) -> int:
+        trainer = self.trainer
+        return trainer.current_epoch if trainer is not None else 0
+
+    def train_dataloader(self) -> DataLoader:
+        windows = _RandomWindows(self.train_sampler, self.n_batches, self.batch_size, self.seed,
+                                 self._epoch)
+        return DataLoader(windows, batch_size=None)
+
+    def val_dataloader(self) -> DataLoader:
+        return DataLoader(_FixedBatch(self.val_batch), batch_size=256)
+
+    def test_dataloader(self) -> DataLoader:
+        return DataLoader(_FixedBatch(self.test_batch), batch_size=256)
+
+
+class SimDataModule(FlightDataModule):
+    """Flights from `BallSimulator`: `n_train` (incl. validation) and `n_test`, seeded."""
+
+    name = "sim"
+
+    def __init__(
+        self, simulator: BallSimulator | None = None, n_train: int = 2000, n_test: int = 200,
+        **kwargs,
+    ) -> None:
+        super().__init__(**kwargs)
+        if n_train < 2 or n_test < 1:
+            raise ValueError(f"need n_train >= 2 and n_test >= 1, got {n_train}, {n_test}")
+        self.simulator = simulator or BallSimulator()
+        self.n_train, self.n_test = n_train, n_test
+
+    def load_flights(self) -> tuple[list[Flight], list[Flight]]:
+        # distinct seed streams keep the test flights fixed when n_train changes
+        train = self.simulator.simulate(self.n_train, seed=self.seed * 2 + 1)
+        test = self.simulator.simulate(self.n_test, seed=self.seed * 2 + 2)
+        return train, test

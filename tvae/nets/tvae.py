@@ -1,0 +1,142 @@
+"""The Trajectory Variational Auto-Encoder (Gomez-Gonzalez et al., RA-L 2020), as a plain nn.Module.
+
+Shapes: B trajectories, S samples, T grid steps, D dimensions, Z latent size.
+Positions go in and come out in data units (metres); the network standardises internally with
+the training set's per-axis mean and std, which it keeps as buffers.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from tvae.nets.common import Standardizer, mlp
+
+
+class TrajectoryVAE(nn.Module):
+    """Encoder g(x, x̂) → N(μ_z, σ_z²); decoder f(x, x̂, z) → ŷ for every grid step.
+
+    With `conditional_independence` the decoder sees only z (the paper's "TVAE CI").
+    The observation noise Σ_y is diagonal and learned (log-variance in standardised units).
+    """
+
+    def __init__(
+        self,
+        n_steps: int,
+        dim: int,
+        latent_dim: int = 64,
+        encoder_hidden: Sequence[int] = (512, 128),
+        decoder_hidden: Sequence[int] = (512, 128),
+        decoder_out_hidden: Sequence[int] = (1024,),
+        conditional_independence: bool = False,
+        loc: Sequence[float] | None = None,
+        scale: Sequence[float] | None = None,
+    ) -> None:
+        super().__init__()
+        self.n_steps, self.dim, self.latent_dim = n_steps, dim, latent_dim
+        self.conditional_independence = conditional_independence
+        self.scaler = Standardizer(dim, loc, scale)
+        n_in = n_steps * (dim + 1)
+        self.encoder = mlp([n_in, *encoder_hidden], final_activation=True)
+        self.enc_mean = nn.Linear(encoder_hidden[-1] if encoder_hidden else n_in, latent_dim)
+        self.enc_logvar = nn.Linear(encoder_hidden[-1] if encoder_hidden else n_in, latent_dim)
+        if conditional_independence:
+            self.past_net = None
+            head_in = latent_dim
+        else:
+            self.past_net = mlp([n_in, *decoder_hidden], final_activation=True)
+            head_in = latent_dim + (decoder_hidden[-1] if decoder_hidden else n_in)
+        self.head = mlp([head_in, *decoder_out_hidden, n_steps * dim])
+        self.log_noise = nn.Parameter(torch.zeros(dim))
+
+    @classmethod
+    def from_hparams(cls, hp: dict) -> TrajectoryVAE:
+        """The network described by a checkpoint's hyperparameters (extra keys are ignored)."""
+        return cls(
+            n_steps=hp["n_steps"], dim=hp["dim"], latent_dim=hp["latent_dim"],
+            encoder_hidden=hp["encoder_hidden"], decoder_hidden=hp["decoder_hidden"],
+            decoder_out_hidden=hp["decoder_out_hidden"],
+            conditional_independence=hp["conditional_independence"],
+            loc=hp["loc"], scale=hp["scale"],
+        )
+
+    def _flat_input(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(B, T, D) metres + (B, T) mask → (B, T·(D+1)) standardised, zero where unobserved."""
+        m = mask.to(values.dtype)[..., None]  # (B, T, 1)
+        x = self.scaler.forward(values) * m
+        return torch.cat([x, m], dim=-1).flatten(1)
+
+    def encode(self, values: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """q(z | observations): mean and log-variance, each (B, Z)."""
+        h = self.encoder(self._flat_input(values, mask))
+        return self.enc_mean(h), self.enc_logvar(h)
+
+    def past_features(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor | None:
+        """The decoder's summary of the given past (B, H), or None for the CI variant."""
+        if self.past_net is None:
+            return None
+        return self.past_net(self._flat_input(values, mask))
+
+    def decode(self, z: torch.Tensor, past: torch.Tensor | None) -> torch.Tensor:
+        """z (..., B, Z) and past features (B, H) → ŷ (..., B, T, D), standardised units."""
+        if past is not None:
+            z = torch.cat([z, past.expand(*z.shape[:-1], past.shape[-1])], dim=-1)
+        return self.head(z).unflatten(-1, (self.n_steps, self.dim))
+
+    def loss_terms(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Negative ELBO per trajectory, averaged over the batch, and its two terms.
+
+        kl  = KL(q(z | whole window) ‖ q(z | given past)), closed form;
+        nll = -log N(y | ŷ(past, z), Σ_y) over every observed step of the window, with one
+              reparametrised z ~ q(z | whole window).
+        """
+        mu_q, logvar_q = self.encode(batch["values"], batch["mask"])
+        mu_p, logvar_p = self.encode(batch["inputs"], batch["input_mask"])
+        z = mu_q + torch.exp(0.5 * logvar_q) * torch.randn_like(mu_q)
+        y_hat = self.decode(z, self.past_features(batch["inputs"], batch["input_mask"]))
+        kl = gaussian_kl(mu_q, logvar_q, mu_p, logvar_p).mean()
+        nll = self.gaussian_nll(y_hat, self.scaler.forward(batch["values"]), batch["mask"]).mean()
+        return {"loss": kl + nll, "kl": kl, "nll": nll}
+
+    def gaussian_nll(self, y_hat: torch.Tensor, y: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """-log N(y | ŷ, Σ_y) summed over observed steps and dims: (..., T, D) → (...)."""
+        sq = (y - y_hat) ** 2 * torch.exp(-self.log_noise)
+        per_step = 0.5 * (sq + self.log_noise + math.log(2 * math.pi)).sum(-1)  # (..., T)
+        return (per_step * mask.to(per_step.dtype)).sum(-1)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        values: torch.Tensor,
+        mask: torch.Tensor,
+        n_samples: int,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Trajectories drawn given the past: (B, T, D) + (B, T) → (S, B, T, D) in metres.
+
+        Encodes the past once, draws S latents and decodes them in one batch.
+        """
+        mu, logvar = self.encode(values, mask)  # (B, Z)
+        eps = torch.randn(
+            (n_samples, *mu.shape), generator=generator, device=mu.device, dtype=mu.dtype
+        )
+        z = mu + torch.exp(0.5 * logvar) * eps  # (S, B, Z)
+        y_hat = self.decode(z, self.past_features(values, mask))  # (S, B, T, D)
+        return self.scaler.inverse(y_hat)
+
+    @property
+    def noise_var(self) -> torch.Tensor:
+        """Learned observation-noise variance per axis (D,), in data units squared."""
+        return torch.exp(self.log_noise) * self.scaler.scale**2
+
+
+def gaussian_kl(
+    mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, logvar_p: torch.Tensor
+) -> torch.Tensor:
+    """KL(N(μ_q, σ_q²) ‖ N(μ_p, σ_p²)) for diagonal Gaussians, summed over the last axis."""
+    var_ratio = torch.exp(logvar_q - logvar_p)
+    mean_term = (mu_q - mu_p) ** 2 * torch.exp(-logvar_p)
+    return 0.5 * (var_ratio + mean_term - 1.0 - (logvar_q - logvar_p)).sum(-1)

@@ -1,0 +1,50 @@
+"""Figures logged with runs: predicted mean ± 1σ against the observed flight (paper, Fig. 2)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from tvae.predictor import Predictor  # noqa: E402
+
+AXES = ("x", "y", "z")
+
+
+def plot_predictions(
+    predictor: Predictor,
+    flights: Sequence[tuple[np.ndarray, np.ndarray]],
+    n_given: int = 30,
+    title: str = "",
+) -> plt.Figure:
+    """One row per flight (times (N,), positions (N, D)), one column per axis."""
+    dim = predictor.dim
+    fig, axes = plt.subplots(len(flights), dim, figsize=(4 * dim, 2.6 * len(flights)),
+                             squeeze=False, sharex="row")
+    for row, (times, pos) in enumerate(flights):
+        t0 = times[0]
+        keep = times <= t0 + predictor.horizon
+        times, pos = times[keep], pos[keep]
+        grid_t = t0 + np.arange(predictor.n_steps) * predictor.dt
+        f = predictor.predict(times[:n_given], pos[:n_given], grid_t, n_samples=30, seed=row)
+        std = np.sqrt(np.diagonal(f.cov, axis1=1, axis2=2))
+        for d in range(dim):
+            ax = axes[row, d]
+            ax.fill_between(grid_t - t0, f.mean[:, d] - std[:, d], f.mean[:, d] + std[:, d],
+                            color="tab:blue", alpha=0.3, label="±1σ")
+            ax.plot(grid_t - t0, f.mean[:, d], color="tab:blue", label="predicted mean")
+            ax.plot(times[n_given:] - t0, pos[n_given:, d], ".", ms=2, color="0.4",
+                    label="observed (future)")
+            ax.plot(times[:n_given] - t0, pos[:n_given, d], ".", ms=3, color="tab:red",
+                    label=f"given ({n_given})")
+            ax.set_xlabel("time (s)")
+            ax.set_ylabel(f"{AXES[d] if d < 3 else f'dim {d}'} (m)")
+    axes[0, 0].legend(fontsize=7, loc="best")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig

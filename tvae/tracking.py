@@ -1,0 +1,70 @@
+"""MLflow bookkeeping of a training run: config, checkpoints, figures, final status."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.loggers import MLFlowLogger
+from omegaconf import DictConfig, OmegaConf
+
+
+def flatten(tree: Any, prefix: str = "") -> dict[str, str]:
+    """Nested config → {"a/b/c": "value"} with every leaf as a string."""
+    if isinstance(tree, dict):
+        out: dict[str, str] = {}
+        for k, v in tree.items():
+            out.update(flatten(v, f"{prefix}{k}/"))
+        return out
+    return {prefix.rstrip("/"): str(tree)}
+
+
+class RunRecord:
+    """Writes to the MLflow run behind a Lightning MLFlowLogger (a no-op without one)."""
+
+    def __init__(self, logger: MLFlowLogger | None) -> None:
+        self.logger = logger
+
+    @property
+    def run_id(self) -> str | None:
+        return self.logger.run_id if self.logger is not None else None
+
+    def log_config(self, cfg: DictConfig, resumed: bool) -> None:
+        """Resolved config as params (new runs only: MLflow params are immutable) and as YAML."""
+        if self.logger is None:
+            return
+        container = OmegaConf.to_container(cfg, resolve=True)
+        if not resumed:
+            params = {k: v for k, v in flatten(container).items() if not k.startswith("hydra")}
+            self.logger.log_hyperparams(params)
+        name = "config_resumed.yaml" if resumed else "config.yaml"
+        self.logger.experiment.log_text(self.run_id, OmegaConf.to_yaml(container), name)
+
+    def log_metrics(self, metrics: dict[str, float]) -> None:
+        if self.logger is not None and metrics:
+            self.logger.log_metrics(metrics)
+
+    def log_checkpoints(self, ckpt: ModelCheckpoint | None) -> None:
+        """Best and last checkpoint files as artifacts; the best one's local path as a tag."""
+        if self.logger is None or ckpt is None:
+            return
+        client = self.logger.experiment
+        if ckpt.best_model_path:
+            client.set_tag(self.run_id, "best_checkpoint", str(Path(ckpt.best_model_path).resolve()))
+        for path in {ckpt.best_model_path, ckpt.last_model_path} - {""}:
+            if Path(path).is_file():
+                client.log_artifact(self.run_id, path, "checkpoints")
+
+    def log_figure(self, figure: Any, name: str) -> None:
+        if self.logger is not None:
+            self.logger.experiment.log_figure(self.run_id, figure, name)
+
+    def set_tags(self, tags: dict[str, Any]) -> None:
+        if self.logger is not None:
+            for k, v in tags.items():
+                self.logger.experiment.set_tag(self.run_id, k, str(v))
+
+    def finish(self, failed: bool) -> None:
+        if self.logger is not None:
+            self.logger.experiment.set_terminated(self.run_id, "FAILED" if failed else "FINISHED")

@@ -1,0 +1,131 @@
+"""`tvae-train`: compose data × model × trainer from conf/, train, test, log to MLflow.
+
+    tvae-train                                  # default TVAE on simulated flights
+    tvae-train model=tvae_ci trainer.max_epochs=50
+    tvae-train ckpt_path=outputs/train/<run>/checkpoints/last.ckpt   # resume the same run
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import hydra
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from lightning.pytorch.loggers import MLFlowLogger
+from omegaconf import DictConfig, OmegaConf
+
+from tvae.tracking import RunRecord
+
+log = logging.getLogger(__name__)
+CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+def repo_root() -> str:
+    """Where mlruns/ and outputs/ go: $TVAE_ROOT, else the checkout holding this package."""
+    return os.environ.get("TVAE_ROOT", str(Path(__file__).resolve().parents[1]))
+
+
+if not OmegaConf.has_resolver("tvae_root"):
+    OmegaConf.register_new_resolver("tvae_root", repo_root)
+
+
+def train(cfg: DictConfig) -> dict[str, float]:
+    """Train (or resume) one model as configured; returns its final metrics as floats."""
+    L.seed_everything(cfg.seed, workers=True)
+    datamodule = hydra.utils.instantiate(cfg.data)
+    datamodule.setup("fit")
+    model = hydra.utils.instantiate(cfg.model, **datamodule.model_kwargs())
+
+    callbacks: list[Callback] = [
+        hydra.utils.instantiate(c) for c in (cfg.get("callbacks") or {}).values()
+    ]
+    ckpt_cb = next((c for c in callbacks if isinstance(c, ModelCheckpoint)), None)
+    ckpt_path = _resume_path(cfg.get("ckpt_path"))
+    logger = _make_logger(cfg, model, datamodule, ckpt_path)
+    trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks,
+                                                 logger=logger or False)
+    record = RunRecord(logger)
+    record.log_config(cfg, resumed=ckpt_path is not None)
+    record.set_tags({"model": model.model_name, "data": datamodule.name, **(cfg.get("tags") or {})})
+
+    failed = True
+    try:
+        trainer.fit(model, datamodule=datamodule, ckpt_path=ckpt_path)
+        if trainer.interrupted:
+            raise KeyboardInterrupt("training was interrupted")
+        metrics = _floats(trainer.callback_metrics)
+        if ckpt_cb is not None and ckpt_cb.best_model_score is not None:
+            metrics[f"best/{ckpt_cb.monitor}"] = float(ckpt_cb.best_model_score)
+        if cfg.get("test"):
+            best = ckpt_cb.best_model_path if ckpt_cb is not None else ""
+            test_metrics = trainer.test(model, datamodule=datamodule,
+                                        ckpt_path=best or None, verbose=True)
+            metrics.update(_floats(test_metrics[0] if test_metrics else {}))
+            if best and logger is not None:
+                _log_prediction_figure(record, best, datamodule, cfg.get("plot_flights", 3))
+        failed = False
+        return metrics
+    finally:
+        # checkpoints stay on disk either way; the MLflow run gets them and its true status
+        record.log_checkpoints(ckpt_cb)
+        record.finish(failed)
+
+
+def _make_logger(cfg: DictConfig, model: Any, datamodule: Any,
+                 ckpt_path: str | None) -> MLFlowLogger | None:
+    logger_cfg = (cfg.get("logger") or {}).get("mlflow")
+    if logger_cfg is None:
+        return None
+    run_name = cfg.get("run_name") or (
+        f"{model.model_name}-{datamodule.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    )
+    run_id = logger_cfg.get("run_id")
+    if run_id is None and ckpt_path is not None:
+        run_id = torch.load(ckpt_path, map_location="cpu", weights_only=True).get("mlflow_run_id")
+    return hydra.utils.instantiate(logger_cfg, run_name=run_name, run_id=run_id)
+
+
+def _resume_path(ckpt_path: str | None) -> str | None:
+    if ckpt_path is None:
+        return None
+    path = Path(ckpt_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"ckpt_path={ckpt_path}: no checkpoint file there to resume from")
+    return str(path)
+
+
+def _log_prediction_figure(record: RunRecord, best: str, datamodule: Any, n_flights: int) -> None:
+    import matplotlib.pyplot as plt
+
+    from tvae.plots import plot_predictions
+    from tvae.predictor import load_predictor
+
+    predictor = load_predictor(best)
+    flights = [(f.times, f.positions) for f in datamodule.test_flights[:n_flights]]
+    fig = plot_predictions(predictor, flights, n_given=30,
+                           title=f"{predictor.kind}: test flights, 30 given observations")
+    record.log_figure(fig, "predictions.png")
+    plt.close(fig)
+
+
+def _floats(metrics: dict[str, Any]) -> dict[str, float]:
+    return {k: float(v) for k, v in metrics.items()}
+
+
+@hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="train")
+def main(cfg: DictConfig) -> float | None:
+    """Hydra entry point: returns the optimised metric (for sweeps)."""
+    metrics = train(cfg)
+    value = metrics.get(f"best/{cfg.optimized_metric}", metrics.get(cfg.optimized_metric))
+    log.info("%s = %s", cfg.optimized_metric, value)
+    return value
+
+
+if __name__ == "__main__":
+    main()
