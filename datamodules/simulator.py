@@ -28,7 +28,7 @@ class BallSimulator:
     pos_std: Sequence[float] = (0.5, 1.0, 0.01)
     vel_mean: Sequence[float] = (-1.4, 4.5, 2.3)
     vel_std: Sequence[float] = (1.0, 1.0, 1.0)
-    substeps: int = 4
+    substeps: int = 1
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0 or not self.duration > 0:

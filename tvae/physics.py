@@ -47,8 +47,9 @@ class BallPhysics:
         """Positions at times 0, dt, …, (n_steps-1)·dt from initial states.
 
         pos0, vel0: (..., 3) initial position (m) and velocity (m/s); any batch shape (flights,
-        samples). Returns (..., n_steps, 3). Each output step takes `substeps` velocity-Verlet
-        steps; a bounce is resolved inside the sub-step by reflecting z about the plane.
+        samples). Returns (..., n_steps, 3). Each output step takes `substeps` Runge-Kutta 4
+        steps; a bounce is applied at the end of the sub-step that crosses the plane, by
+        reflecting z about it.
         """
         pos = np.array(pos0, dtype=np.float64)
         vel = np.array(vel0, dtype=np.float64)
@@ -61,23 +62,32 @@ class BallPhysics:
         bounce = np.asarray(self.bounce)
         h = dt / substeps
         g = np.array([0.0, 0.0, -self.gravity])
-        acc = self._acceleration(vel, g)
         for step in range(n_steps):
             out[:, step] = pos
             for _ in range(substeps):
-                # velocity Verlet with the drag evaluated at the half-step velocity
-                vel_half = vel + 0.5 * h * acc
-                pos = pos + h * vel_half
-                acc = self._acceleration(vel_half, g)
-                vel = vel_half + 0.5 * h * acc
+                pos, vel = self._rk4(pos, vel, h, g)
                 hit = (pos[:, 2] < self.table_z) & (vel[:, 2] < 0) & (bounces < self.max_bounces)
                 if hit.any():
                     pos[hit, 2] = 2 * self.table_z - pos[hit, 2]
                     vel[hit, 2] = -vel[hit, 2]
                     vel[hit] *= bounce
                     bounces[hit] += 1
-                    acc[hit] = self._acceleration(vel[hit], g)
         return out.reshape(*batch, n_steps, 3)
+
+    def _rk4(
+        self, pos: np.ndarray, vel: np.ndarray, h: float, g: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """One classical Runge-Kutta step of (ẋ, v̇) = (v, a(v)); a depends on v only."""
+        a1 = self._acceleration(vel, g)
+        v2 = vel + 0.5 * h * a1
+        a2 = self._acceleration(v2, g)
+        v3 = vel + 0.5 * h * a2
+        a3 = self._acceleration(v3, g)
+        v4 = vel + h * a3
+        a4 = self._acceleration(v4, g)
+        pos = pos + (h / 6) * (vel + 2 * v2 + 2 * v3 + v4)
+        vel = vel + (h / 6) * (a1 + 2 * a2 + 2 * a3 + a4)
+        return pos, vel
 
     def _acceleration(self, vel: np.ndarray, g: np.ndarray) -> np.ndarray:
         speed = np.sqrt(np.einsum("ij,ij->i", vel, vel))[:, None]

@@ -1,0 +1,112 @@
+"""Training batches: window, cut, masks, augmentation; the simulated DataModule's splits."""
+
+import numpy as np
+import pytest
+import torch
+
+from datamodules import Flight, SimDataModule
+from datamodules.flights import GridFlights
+from datamodules.windows import Augmentation, WindowSampler
+
+
+def _line_flights(lengths, dim=3, dt=0.01):
+    """Flights whose value at step k is k (every axis): windows reveal their offsets."""
+    return [Flight(np.arange(n) * dt, np.repeat(np.arange(n, dtype=float)[:, None], dim, 1))
+            for n in lengths]
+
+
+def test_windows_have_the_horizon_and_consistent_masks():
+    grid = GridFlights.from_flights(_line_flights([50, 8, 20]), 0.01, 10)
+    sampler = WindowSampler(grid, 10, Augmentation())
+    gen = torch.Generator().manual_seed(0)
+    batch = sampler.sample(torch.tensor([0, 1, 2] * 20), gen)
+    assert batch["values"].shape == (60, 10, 3) and batch["mask"].shape == (60, 10)
+    steps = torch.arange(10)
+    assert (batch["input_mask"] == (batch["mask"] & (steps < batch["cut"][:, None]))).all()
+    assert (batch["inputs"] == batch["values"] * batch["input_mask"][..., None]).all()
+    # the 8-step flight: window at 0, steps 8 and 9 unobserved, cut < 8
+    short = batch["mask"][1::3]
+    assert (short[:, :8]).all() and not short[:, 8:].any()
+    assert (batch["cut"][1::3] < 8).all()
+    # the 50-step flight: random starts, consecutive values inside the window
+    long_vals = batch["values"][0::3, :, 0]
+    assert (torch.diff(long_vals, dim=1) == 1).all()
+    assert len(set(long_vals[:, 0].tolist())) > 3 and long_vals[:, 0].max() <= 40
+
+
+def test_fixed_windows_start_at_zero_and_cut_where_told():
+    grid = GridFlights.from_flights(_line_flights([30, 30]), 0.01, 10)
+    batch = WindowSampler(grid, 10, Augmentation()).sample(
+        torch.tensor([0, 1]), torch.Generator(), random_start=False, cut=4, augment=False)
+    assert (batch["values"][:, 0, 0] == 0).all()
+    assert batch["input_mask"].sum(1).tolist() == [4, 4]
+
+
+def test_missing_rate_drops_given_observations_only():
+    grid = GridFlights.from_flights(_line_flights([100] * 4), 0.01, 100)
+    sampler = WindowSampler(grid, 100, Augmentation(missing_rate=0.3))
+    batch = sampler.sample(torch.arange(4).repeat(50), torch.Generator().manual_seed(1))
+    assert batch["mask"].all()  # the targets keep every observation
+    past = torch.arange(100) < batch["cut"][:, None]
+    kept = batch["input_mask"].sum() / past.sum()
+    assert float(kept) == pytest.approx(0.7, abs=0.03)
+
+
+def test_outliers_replace_given_values_within_the_range():
+    grid = GridFlights.from_flights(_line_flights([100] * 4), 0.01, 100)
+    aug = Augmentation(outlier_rate=0.2, outlier_low=(-5.0,) * 3, outlier_high=(-4.0,) * 3)
+    batch = WindowSampler(grid, 100, aug).sample(torch.arange(4).repeat(20),
+                                                 torch.Generator().manual_seed(2))
+    given = batch["input_mask"]
+    changed = given & (batch["inputs"][..., 0] != batch["values"][..., 0])
+    assert float(changed.sum() / given.sum()) == pytest.approx(0.2, abs=0.03)
+    out = batch["inputs"][changed]
+    assert ((out >= -5) & (out <= -4)).all()
+
+
+def test_rotation_and_translation_are_rigid():
+    flights = [Flight(np.arange(20) * 0.01, np.random.default_rng(0).normal(size=(20, 3)))]
+    grid = GridFlights.from_flights(flights, 0.01, 20)
+    aug = Augmentation(rotation_deg=45.0, translation=(0.6, 0.8, 0.0))
+    batch = WindowSampler(grid, 20, aug).sample(torch.zeros(8, dtype=torch.long),
+                                                torch.Generator().manual_seed(3))
+    orig = grid.values[0]
+    for moved in batch["values"]:
+        # distances between points are unchanged, heights are unchanged
+        torch.testing.assert_close(torch.cdist(moved, moved), torch.cdist(orig, orig),
+                                   atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(moved[:, 2], orig[:, 2])
+
+
+@pytest.mark.parametrize("kwargs", [{"missing_rate": 1.0}, {"outlier_rate": -0.1},
+                                    {"rotation_deg": 400}])
+def test_bad_augmentation_is_rejected(kwargs):
+    with pytest.raises(ValueError):
+        Augmentation(**kwargs)
+
+
+def test_sim_datamodule_splits_scales_and_batches():
+    dm = SimDataModule(n_train=50, n_test=10, batch_size=8, windows_per_epoch=32, seed=1)
+    dm.setup("fit")
+    assert (len(dm.train_flights), len(dm.val_flights), len(dm.test_flights)) == (45, 5, 10)
+    kw = dm.model_kwargs()
+    assert kw["n_steps"] == 216 and kw["dim"] == 3 and kw["dt"] == pytest.approx(1 / 180)
+    pos = np.concatenate([f.positions for f in dm.train_flights])
+    np.testing.assert_allclose(kw["loc"], pos.mean(0), rtol=1e-6)
+    batches = list(dm.train_dataloader())
+    assert len(batches) == 4 and batches[0]["values"].shape == (8, 216, 3)
+    val = next(iter(dm.val_dataloader()))
+    assert val["values"].shape == (5, 216, 3)
+    # same seed, same data; the test flights do not depend on n_train
+    dm2 = SimDataModule(n_train=80, n_test=10, seed=1)
+    dm2.setup()
+    np.testing.assert_array_equal(dm.test_flights[0].positions, dm2.test_flights[0].positions)
+
+
+def test_datamodule_rejects_bad_settings():
+    with pytest.raises(ValueError, match="val_fraction"):
+        SimDataModule(val_fraction=1.5)
+    with pytest.raises(ValueError, match="windows_per_epoch"):
+        SimDataModule(batch_size=64, windows_per_epoch=10)
+    with pytest.raises(ValueError, match="missing_rate"):
+        SimDataModule(missing_rate=2.0)
