@@ -15,7 +15,7 @@ from datamodules.windows import Augmentation, WindowSampler
 
 
 class _RandomWindows(IterableDataset):
-    """One epoch of freshly sampled training batches, seeded by (seed, epoch) for reproducibility."""
+    """One epoch of freshly sampled training batches, seeded by (seed, epoch): reproducible."""
 
     def __init__(
         self, sampler: WindowSampler, n_batches: int, batch_size: int, seed: int,

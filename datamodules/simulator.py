@@ -32,7 +32,9 @@ class BallSimulator:
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0 or not self.duration > 0:
-            raise ValueError(f"rate_hz and duration must be > 0, got {self.rate_hz}, {self.duration}")
+            raise ValueError(
+                f"rate_hz and duration must be > 0, got {self.rate_hz}, {self.duration}"
+            )
         if self.noise_std < 0:
             raise ValueError(f"noise_std must be >= 0, got {self.noise_std}")
         for name in ("pos_mean", "pos_std", "vel_mean", "vel_std"):

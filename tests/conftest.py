@@ -1,4 +1,4 @@
-"""Shared fixtures: configs composed from the real conf/ with small overrides, a tiny trained run."""
+"""Shared fixtures: configs composed from the real conf/ with small overrides; a tiny run."""
 
 from __future__ import annotations
 

@@ -18,7 +18,7 @@ _PRIMITIVES = (bool, int, float, str, type(None))
 
 
 def check_primitive(value: Any, where: str) -> None:
-    """Raise TypeError unless `value` is built from primitives, lists, tuples and str-keyed dicts."""
+    """TypeError unless `value` is built from primitives, lists, tuples and str-keyed dicts."""
     if isinstance(value, _PRIMITIVES):
         return
     if isinstance(value, list | tuple):

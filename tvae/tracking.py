@@ -34,10 +34,10 @@ class RunRecord:
         """Resolved config as params (new runs only: MLflow params are immutable) and as YAML."""
         if self.logger is None:
             return
-        container = OmegaConf.to_container(cfg, resolve=True)
+        own = OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"])
+        container = OmegaConf.to_container(own, resolve=True)
         if not resumed:
-            params = {k: v for k, v in flatten(container).items() if not k.startswith("hydra")}
-            self.logger.log_hyperparams(params)
+            self.logger.log_hyperparams(flatten(container))
         name = "config_resumed.yaml" if resumed else "config.yaml"
         self.logger.experiment.log_text(self.run_id, OmegaConf.to_yaml(container), name)
 
@@ -51,7 +51,8 @@ class RunRecord:
             return
         client = self.logger.experiment
         if ckpt.best_model_path:
-            client.set_tag(self.run_id, "best_checkpoint", str(Path(ckpt.best_model_path).resolve()))
+            best = str(Path(ckpt.best_model_path).resolve())
+            client.set_tag(self.run_id, "best_checkpoint", best)
         for path in {ckpt.best_model_path, ckpt.last_model_path} - {""}:
             if Path(path).is_file():
                 client.log_artifact(self.run_id, path, "checkpoints")

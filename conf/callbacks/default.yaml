@@ -13,6 +13,3 @@ early_stopping:
   mode: ${callbacks.model_checkpoint.mode}
   patience: 20
   check_finite: true
-lr_monitor:
-  _target_: lightning.pytorch.callbacks.LearningRateMonitor
-  logging_interval: epoch

@@ -2,8 +2,8 @@ _target_: lightning.Trainer
 accelerator: auto        # CPU here, GPU where there is one
 devices: 1
 min_epochs: 1
-max_epochs: 300
-max_time: null           # e.g. "00:00:14:00" to cap the wall time
+max_epochs: 400
+max_time: "00:00:14:00"   # DD:HH:MM:SS cap, keeps the default run inside 15 min; null = none
 gradient_clip_val: 10.0
 check_val_every_n_epoch: 1
 log_every_n_steps: 10

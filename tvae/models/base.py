@@ -50,6 +50,9 @@ class ForecastModule(L.LightningModule):
                      prog_bar=name == "loss")
         return terms["loss"]
 
+    def on_train_epoch_end(self) -> None:
+        self.log("train/lr", self.optimizers().param_groups[0]["lr"])
+
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         size = len(batch["cut"])
         for name, value in self.loss_terms(batch).items():

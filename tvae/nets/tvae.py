@@ -101,7 +101,9 @@ class TrajectoryVAE(nn.Module):
         nll = self.gaussian_nll(y_hat, self.scaler.forward(batch["values"]), batch["mask"]).mean()
         return {"loss": kl + nll, "kl": kl, "nll": nll}
 
-    def gaussian_nll(self, y_hat: torch.Tensor, y: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def gaussian_nll(
+        self, y_hat: torch.Tensor, y: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
         """-log N(y | ŷ, Σ_y) summed over observed steps and dims: (..., T, D) → (...)."""
         sq = (y - y_hat) ** 2 * torch.exp(-self.log_noise)
         per_step = 0.5 * (sq + self.log_noise + math.log(2 * math.pi)).sum(-1)  # (..., T)

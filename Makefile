@@ -1,0 +1,44 @@
+# Two commands do everything on a fresh machine:
+#   make train   set up .venv (first time) and train the default TVAE on simulated flights
+#   make test    set up .venv (first time) and run the test suite (what CI runs)
+PY      ?= python3.11
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+TORCH   ?= torch==2.13.0
+
+.PHONY: setup train test test-slow lint bench ui clean
+
+setup: $(STAMP)
+
+# torch first, from the CPU wheel (an unpinned torch resolves to a multi-GB CUDA build); then the
+# project; then hydra-optuna-sweeper without its stale optuna<3 pin (see README, "Installing").
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q "$(TORCH)"
+	$(BIN)/python -m pip install -q -e ".[dev]"
+	$(BIN)/python -m pip install -q --no-deps hydra-optuna-sweeper==1.3.0
+	touch $(STAMP)
+
+train: $(STAMP)
+	$(BIN)/tvae-train $(ARGS)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+bench: $(STAMP)
+	$(BIN)/python bench/latency.py $(ARGS)
+
+ui: $(STAMP)
+	MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false $(BIN)/mlflow server \
+	  --backend-store-uri sqlite:///mlruns/mlflow.db --workers 1 --host 127.0.0.1 --port 5000
+
+clean:
+	rm -rf outputs multirun .pytest_cache .ruff_cache

@@ -1,0 +1,147 @@
+"""The downstream contract: load_predictor(path).predict(times, obs, pred_times, n_samples)."""
+
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+import tvae
+
+
+@pytest.fixture(scope="module")
+def predictor(tiny_run):
+    return tvae.load_predictor(tiny_run["ckpt"])
+
+
+@pytest.fixture(scope="module")
+def flight(tiny_run):
+    from datamodules.simulator import BallSimulator
+
+    f = BallSimulator().simulate(1, seed=123)[0]
+    return 10.0 + f.times, f.positions  # any clock
+
+
+def test_forecast_shapes_and_moments(predictor, flight):
+    times, obs = flight
+    pred_times = times[30:200:10]
+    f = predictor.predict(times[:30], obs[:30], pred_times, n_samples=25, seed=0)
+    assert isinstance(f, tvae.Forecast)
+    assert f.mean.shape == (17, 3) and f.cov.shape == (17, 3, 3) and f.samples.shape == (25, 17, 3)
+    np.testing.assert_allclose(f.mean, f.samples.mean(0))
+    np.testing.assert_allclose(f.cov[4], np.cov(f.samples[:, 4].T), rtol=1e-10)
+    np.testing.assert_allclose(f.cov, np.swapaxes(f.cov, 1, 2))
+    assert (np.linalg.eigvalsh(f.cov) > -1e-12).all()
+    assert f.noise_var.shape == (3,) and (f.noise_var > 0).all()
+    np.testing.assert_array_equal(f.times, pred_times)
+
+
+def test_same_seed_same_forecast_and_clock_shift_invariance(predictor, flight):
+    times, obs = flight
+    a = predictor.predict(times[:20], obs[:20], times[40:60], seed=3)
+    b = predictor.predict(times[:20] - 10.0, obs[:20], times[40:60] - 10.0, seed=3)
+    np.testing.assert_allclose(a.samples, b.samples, atol=1e-6)
+
+
+def test_prediction_between_grid_steps_is_interpolated(predictor, flight):
+    times, obs = flight
+    dt = predictor.dt
+    t0 = times[0]
+    grid = predictor.predict(times[:20], obs[:20], t0 + np.array([50, 51]) * dt, seed=1)
+    mid = predictor.predict(times[:20], obs[:20], t0 + np.array([50.25]) * dt, seed=1)
+    expected = 0.75 * grid.samples[:, 0] + 0.25 * grid.samples[:, 1]
+    np.testing.assert_allclose(mid.samples[:, 0], expected, atol=1e-6)
+
+
+def test_missing_rows_and_zero_observations(predictor, flight):
+    times, obs = flight
+    holes = obs[:30].copy()
+    holes[[3, 7, 8]] = np.nan
+    f = predictor.predict(times[:30], holes, times[30:40])
+    assert np.isfinite(f.mean).all()
+    prior = predictor.predict(np.empty(0), np.empty((0, 3)), times[:50], t_start=times[0])
+    assert prior.mean.shape == (50, 3) and np.isfinite(prior.cov).all()
+    with pytest.raises(ValueError, match="t_start"):
+        predictor.predict(np.empty(0), np.empty((0, 3)), times[:5])
+
+
+def test_batched_prediction_matches_shapes(predictor, flight):
+    times, obs = flight
+    out = predictor.predict_batch([times[:10], times[:40] + 3.0], [obs[:10], obs[:40]],
+                                  [times[10:20], times[40:45] + 3.0], n_samples=8)
+    assert [f.mean.shape for f in out] == [(10, 3), (5, 3)]
+    assert [f.samples.shape[0] for f in out] == [8, 8]
+
+
+@pytest.mark.parametrize(
+    "change, error, match",
+    [
+        (dict(obs=lambda o: o[:, :2]), ValueError, r"obs must have shape"),
+        (dict(obs=lambda o: o[:-1]), ValueError, r"obs must have shape"),
+        (dict(times=lambda t: t[::-1]), ValueError, r"strictly increasing"),
+        (dict(times=lambda t: np.r_[t[:1], t[:-1]]), ValueError, r"strictly increasing"),
+        (dict(times=lambda t: np.r_[t[:-1], np.nan]), ValueError, r"times must be finite"),
+        (dict(times=lambda t: t[:, None]), ValueError, r"times must be 1-D"),
+        (dict(obs=lambda o: np.where(o > 1e9, 0, np.inf)), ValueError, r"inf"),
+        (dict(obs=lambda o: o.astype(str)), TypeError, r"obs must be numeric"),
+        (dict(times=lambda t: [str(x) for x in t]), TypeError, r"times must be numeric"),
+        (dict(pred=lambda q, t: q - 5.0), ValueError, r"before the trajectory start"),
+        (dict(pred=lambda q, t: t[0] + np.array([2.0])), ValueError, r"past the horizon"),
+        (dict(pred=lambda q, t: np.array([])), ValueError, r"pred_times must be a non-empty"),
+        (dict(pred=lambda q, t: q * np.nan), ValueError, r"pred_times must be finite"),
+        (dict(times=lambda t: t + np.r_[np.zeros(19), 5.0]), ValueError, r"outside the model's"),
+    ],
+)
+def test_bad_input_raises_a_clear_error(predictor, flight, change, error, match):
+    times, obs = flight
+    t, o, q = times[:20], obs[:20], times[20:30]
+    t = change.get("times", lambda x: x)(t)
+    o = change.get("obs", lambda x: x)(o)
+    q = change.get("pred", lambda x, _: x)(q, times)
+    with pytest.raises(error, match=match):
+        predictor.predict(t, o, q)
+
+
+@pytest.mark.parametrize("n, error", [(1, ValueError), (2.5, TypeError), (True, TypeError)])
+def test_bad_sample_counts(predictor, flight, n, error):
+    times, obs = flight
+    with pytest.raises(error, match="n_samples"):
+        predictor.predict(times[:5], obs[:5], times[5:6], n_samples=n)
+
+
+def test_files_that_are_not_our_checkpoints(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        tvae.load_predictor(tmp_path / "missing.ckpt")
+    junk = tmp_path / "junk.ckpt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a tvae checkpoint"):
+        tvae.load_predictor(junk)
+    other = tmp_path / "other.ckpt"
+    torch.save({"state_dict": {}}, other)
+    with pytest.raises(ValueError, match="not a tvae checkpoint"):
+        tvae.load_predictor(other)
+    weird = tmp_path / "weird.ckpt"
+    torch.save({"tvae_format": {"version": 1, "kind": "alien"}, "hyper_parameters": {},
+                "state_dict": {}}, weird)
+    with pytest.raises(ValueError, match="unknown model kind"):
+        tvae.load_predictor(weird)
+
+
+def test_checkpoint_round_trip_in_a_fresh_process(tiny_run, predictor, flight):
+    """Plain downstream code: no Hydra, no Lightning, weights_only loading."""
+    times, obs = flight
+    np.save(tiny_run["root"] / "q.npy", np.stack([times[:30], *obs[:30].T]))
+    code = textwrap.dedent(f"""
+        import sys, numpy as np, tvae
+        q = np.load({str(tiny_run['root'] / 'q.npy')!r})
+        p = tvae.load_predictor({str(tiny_run['ckpt'])!r})
+        f = p.predict(q[0], q[1:].T, q[0][10:30], n_samples=12, seed=7)
+        np.save({str(tiny_run['root'] / 'mean.npy')!r}, f.mean)
+        print(sorted(m for m in sys.modules if m.split('.')[0] in ('lightning', 'hydra')))
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"  # neither Lightning nor Hydra was imported
+    here = predictor.predict(times[:30], obs[:30], times[10:30], n_samples=12, seed=7)
+    np.testing.assert_allclose(np.load(tiny_run["root"] / "mean.npy"), here.mean, rtol=1e-6)

@@ -1,0 +1,126 @@
+"""Training through the real Hydra configs: wiring, MLflow record, failure, resume, learning."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import hydra
+import mlflow
+import numpy as np
+import pytest
+import torch
+
+import tvae
+from tvae.predictor import TVAEPredictor
+from tvae.train import train
+
+
+def _client(root: Path) -> mlflow.MlflowClient:
+    return mlflow.MlflowClient(tracking_uri=f"sqlite:///{root}/mlruns/mlflow.db")
+
+
+def _only_run(root: Path):
+    client = _client(root)
+    runs = client.search_runs([client.get_experiment_by_name("train").experiment_id])
+    assert len(runs) == 1
+    return client, runs[0]
+
+
+@pytest.mark.parametrize("model", ["tvae", "tvae_ci"])
+def test_fast_dev_run_from_the_real_configs(make_cfg, model):
+    cfg = make_cfg(f"model={model}", "debug=fast_dev_run", "data.n_train=20", "data.n_test=4")
+    metrics = train(cfg)
+    assert np.isfinite(metrics["val/loss"]) and "test/err_given30" in metrics
+
+
+def test_a_run_records_config_curves_checkpoint_and_figure(tiny_run):
+    client, run = _only_run(tiny_run["root"])
+    assert run.info.status == "FINISHED"
+    assert run.info.run_name.startswith("tvae-sim-")
+    assert run.data.params["model/latent_dim"] == "8"
+    assert run.data.params["data/simulator/physics/drag"] == "0.15"
+    for name in ["val/loss", "val/kl", "val/nll", "val/err_mean", "val/err_h10", "train/loss"]:
+        assert len(client.get_metric_history(run.info.run_id, name)) == 2, name  # per epoch
+    assert "test/err_given50" in run.data.metrics
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert {"config.yaml", "predictions.png", "checkpoints"} <= artifacts
+    ckpts = {a.path for a in client.list_artifacts(run.info.run_id, "checkpoints")}
+    assert ckpts == {"checkpoints/best.ckpt", "checkpoints/last.ckpt"}
+    best = Path(run.data.tags["best_checkpoint"])
+    assert best == tiny_run["ckpt"].resolve() and best.is_file()
+    # checkpoint hyperparameters are primitives: loads with weights_only
+    hp = torch.load(best, weights_only=True)["hyper_parameters"]
+    assert hp["encoder_hidden"] == [32] and isinstance(hp["loc"], list)
+    assert tiny_run["metrics"]["best/val/loss"] == pytest.approx(run.data.metrics["val/loss"],
+                                                                 rel=0.5)
+
+
+def test_a_crashed_run_is_failed_and_keeps_its_checkpoints(make_cfg, tmp_path):
+    cfg = make_cfg("debug=tiny", "trainer.max_epochs=4", "+callbacks.boom.epoch=1",
+                   "+callbacks.boom._target_=tests.helpers.FailAtEpoch")
+    with pytest.raises(RuntimeError, match="deliberate failure"):
+        train(cfg)
+    client, run = _only_run(tmp_path)
+    assert run.info.status == "FAILED"
+    assert len(client.get_metric_history(run.info.run_id, "val/loss")) >= 1
+    assert (tmp_path / "run" / "checkpoints" / "best.ckpt").is_file()
+    assert {a.path for a in client.list_artifacts(run.info.run_id, "checkpoints")}
+
+
+def test_resume_continues_the_same_run(make_cfg, tmp_path):
+    train(make_cfg("debug=tiny", "trainer.max_epochs=2"))
+    last = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    assert torch.load(last, weights_only=True)["epoch"] == 1
+    train(make_cfg("debug=tiny", "trainer.max_epochs=3", f"ckpt_path={last}"))
+    client, run = _only_run(tmp_path)  # still one run
+    assert run.info.status == "FINISHED"
+    assert len(client.get_metric_history(run.info.run_id, "val/loss")) == 3
+    assert torch.load(last, weights_only=True)["epoch"] == 2
+
+
+def test_resume_from_a_missing_checkpoint_is_a_clear_error(make_cfg, tmp_path):
+    with pytest.raises(FileNotFoundError, match="ckpt_path"):
+        train(make_cfg("debug=tiny", f"ckpt_path={tmp_path}/nope.ckpt"))
+
+
+def test_training_lowers_the_prediction_error(make_cfg, tmp_path):
+    """A small problem the model must actually learn: error given 30 observations drops."""
+    cfg = make_cfg("debug=tiny", "logger=none", "test=false", "data.n_train=400", "data.n_test=40",
+                   "data.horizon=0.5", "data.simulator.duration=0.5", "data.windows_per_epoch=2048",
+                   "data.batch_size=64", "model.latent_dim=16", "model.encoder_hidden=[128]",
+                   "model.decoder_hidden=[128]", "model.decoder_out_hidden=[256]", "model.lr=3e-3",
+                   "trainer.max_epochs=30")
+    dm = hydra.utils.instantiate(cfg.data)
+    dm.setup()
+    untrained = hydra.utils.instantiate(cfg.model, **dm.model_kwargs())
+    before = _mean_future_error(TVAEPredictor(dict(untrained.hparams), untrained.state_dict()), dm)
+    train(cfg)
+    after = _mean_future_error(tvae.load_predictor(tmp_path / "run/checkpoints/best.ckpt"), dm)
+    assert after < 0.3 * before, (before, after)
+    assert after < 0.25, after  # metres, 30 observations given, 60 steps ahead at most
+
+
+def _mean_future_error(predictor: tvae.Predictor, dm) -> float:
+    errs = []
+    for f in dm.test_flights:
+        fc = predictor.predict(f.times[:30], f.positions[:30], f.times[30:], seed=0)
+        errs.append(np.linalg.norm(fc.mean - f.positions[30:], axis=1))
+    return float(np.concatenate(errs).mean())
+
+
+def test_cli_entry_point_runs_and_returns_the_metric(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "tvae.train", "debug=tiny", "logger=none", "test=false",
+         f"paths.root_dir={tmp_path}", "trainer.max_epochs=1"],
+        capture_output=True, text=True, cwd=tmp_path,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "val/loss = " in out.stderr + out.stdout
+    assert list((tmp_path / "outputs" / "train").glob("*/checkpoints/best.ckpt"))
+
+
+def test_bad_config_values_fail_early_with_the_name(make_cfg):
+    with pytest.raises(Exception, match="encoder_hidden"):
+        train(make_cfg("debug=tiny", "model.encoder_hidden=[0]"))
+    with pytest.raises(Exception, match="missing_rate"):
+        train(make_cfg("debug=tiny", "data.missing_rate=1.5"))
