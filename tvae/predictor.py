@@ -120,11 +120,11 @@ class Predictor:
             gen.manual_seed(int(seed))
         with torch.inference_mode():
             grid_samples = self._sample(values, mask, n_samples, gen)  # (S, B, T, D)
-        grid_samples = grid_samples.double().cpu().numpy()
-        noise = self._noise_var()
-        return [
-            _forecast(grid_samples[:, b], q, pos, noise) for b, (q, pos) in enumerate(queries)
-        ]
+            noise = self._noise_var()
+            return [
+                _forecast(grid_samples[:, b], q, pos, noise)
+                for b, (q, pos) in enumerate(queries)
+            ]
 
     # --- input checks ---------------------------------------------------------------------------
     def _check_observations(
@@ -179,16 +179,29 @@ class Predictor:
         return q
 
 
-def _forecast(grid: np.ndarray, times: np.ndarray, pos: np.ndarray, noise: np.ndarray) -> Forecast:
+def _forecast(
+    grid: torch.Tensor, times: np.ndarray, pos: np.ndarray, noise: np.ndarray
+) -> Forecast:
     """Interpolate (S, T, D) grid samples at fractional steps `pos` (K,) and take moments."""
     n_steps = grid.shape[1]
     i0 = np.clip(np.floor(pos).astype(np.int64), 0, n_steps - 2)
-    w = np.clip(pos - i0, 0.0, 1.0)[None, :, None]
-    samples = (1.0 - w) * grid[:, i0] + w * grid[:, i0 + 1]  # (S, K, D)
-    mean = samples.mean(0)
+    frac = np.clip(pos - i0, 0.0, 1.0)
+    idx = torch.from_numpy(i0).to(grid.device)
+    samples = torch.index_select(grid, 1, idx).double()  # (S, K, D), moments in float64
+    if frac.any():
+        w = torch.from_numpy(frac).to(samples)[None, :, None]
+        samples = (1.0 - w) * samples + w * torch.index_select(grid, 1, idx + 1).double()
+    mean = samples.mean(0)  # (K, D)
     centred = samples - mean
-    cov = np.einsum("skd,ske->kde", centred, centred) / (samples.shape[0] - 1)
-    return Forecast(times=times, mean=mean, cov=cov, samples=samples, noise_var=noise.copy())
+    n = samples.shape[0]
+    cov = (centred[..., :, None] * centred[..., None, :]).sum(0) / (n - 1)  # (K, D, D)
+    return Forecast(
+        times=times,
+        mean=mean.cpu().numpy(),
+        cov=cov.cpu().numpy(),
+        samples=samples.cpu().numpy(),
+        noise_var=noise.copy(),
+    )
 
 
 def _as_float_array(value: Any, name: str, where: str) -> np.ndarray:
@@ -214,13 +227,14 @@ class TVAEPredictor(Predictor):
     kind = "tvae"
 
     def __init__(self, hparams: dict[str, Any], state_dict: dict[str, torch.Tensor],
-                 device: str | torch.device = "cpu") -> None:
+                 device: str | torch.device = "cpu", dtype: str = "float32") -> None:
         from tvae.nets.tvae import TrajectoryVAE
 
         super().__init__(hparams, device)
         self.net = TrajectoryVAE.from_hparams(hparams)
         self.net.load_state_dict(_strip_prefix(state_dict, "net."))
         self.net.to(self.device).eval()
+        self.net.set_compute_dtype(_COMPUTE_DTYPES[dtype])
 
     def _sample(self, values, mask, n_samples, generator):
         return self.net.sample(values, mask, n_samples, generator)
@@ -234,10 +248,19 @@ def _strip_prefix(state_dict: dict[str, torch.Tensor], prefix: str) -> dict[str,
 
 
 PREDICTORS: dict[str, type[Predictor]] = {"tvae": TVAEPredictor}
+_COMPUTE_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
-def load_predictor(path: str | Path, device: str | torch.device = "cpu") -> Predictor:
-    """Load any tvae checkpoint into its predictor (CPU unless `device` says otherwise)."""
+def load_predictor(
+    path: str | Path, device: str | torch.device = "cpu", dtype: str = "float32"
+) -> Predictor:
+    """Load any tvae checkpoint into its predictor.
+
+    device: where the network runs (CPU unless asked). dtype: "float32", or "bfloat16" for the
+    dense layers of neural models (faster on CPUs with AMX or on GPUs, ~0.4 % rounding).
+    """
+    if dtype not in _COMPUTE_DTYPES:
+        raise ValueError(f"dtype must be one of {sorted(_COMPUTE_DTYPES)}, got {dtype!r}")
     ckpt = read_checkpoint(path)
     kind = ckpt["tvae_format"].get("kind")
     if kind not in PREDICTORS:
@@ -247,6 +270,6 @@ def load_predictor(path: str | Path, device: str | torch.device = "cpu") -> Pred
     if missing:
         raise ValueError(f"{path}: checkpoint hyperparameters lack {missing}")
     try:
-        return PREDICTORS[kind](hp, ckpt["state_dict"], device)
+        return PREDICTORS[kind](hp, ckpt["state_dict"], device, dtype)
     except (KeyError, RuntimeError) as exc:
         raise ValueError(f"{path}: checkpoint does not match its {kind} model: {exc}") from None

@@ -43,13 +43,20 @@ class TrajectoryVAE(nn.Module):
         self.encoder = mlp([n_in, *encoder_hidden], final_activation=True)
         self.enc_mean = nn.Linear(encoder_hidden[-1] if encoder_hidden else n_in, latent_dim)
         self.enc_logvar = nn.Linear(encoder_hidden[-1] if encoder_hidden else n_in, latent_dim)
+        if not decoder_out_hidden:
+            raise ValueError("decoder_out_hidden needs at least one layer (where z enters)")
+        # first decoder layer: W [z, past] = W_z z + W_p past, so the past term is computed
+        # once per trajectory, not once per sample
+        self.z_in = nn.Linear(latent_dim, decoder_out_hidden[0])
         if conditional_independence:
-            self.past_net = None
-            head_in = latent_dim
+            self.past_net, self.past_in = None, None
         else:
             self.past_net = mlp([n_in, *decoder_hidden], final_activation=True)
-            head_in = latent_dim + (decoder_hidden[-1] if decoder_hidden else n_in)
-        self.head = mlp([head_in, *decoder_out_hidden, n_steps * dim])
+            past_dim = decoder_hidden[-1] if decoder_hidden else n_in
+            self.past_in = nn.Linear(past_dim, decoder_out_hidden[0], bias=False)
+        self.head = nn.Sequential(
+            nn.ReLU(), mlp([*decoder_out_hidden, n_steps * dim])
+        )
         self.log_noise = nn.Parameter(torch.zeros(dim))
 
     @classmethod
@@ -82,9 +89,10 @@ class TrajectoryVAE(nn.Module):
 
     def decode(self, z: torch.Tensor, past: torch.Tensor | None) -> torch.Tensor:
         """z (..., B, Z) and past features (B, H) → ŷ (..., B, T, D), standardised units."""
+        h = self.z_in(z.to(self.compute_dtype))
         if past is not None:
-            z = torch.cat([z, past.expand(*z.shape[:-1], past.shape[-1])], dim=-1)
-        return self.head(z).unflatten(-1, (self.n_steps, self.dim))
+            h = h + self.past_in(past).to(h.dtype)
+        return self.head(h).float().unflatten(-1, (self.n_steps, self.dim))
 
     def loss_terms(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Negative ELBO per trajectory, averaged over the batch, and its two terms.
@@ -122,12 +130,25 @@ class TrajectoryVAE(nn.Module):
         Encodes the past once, draws S latents and decodes them in one batch.
         """
         mu, logvar = self.encode(values, mask)  # (B, Z)
-        eps = torch.randn(
-            (n_samples, *mu.shape), generator=generator, device=mu.device, dtype=mu.dtype
-        )
+        eps = torch.randn((n_samples, *mu.shape), generator=generator, device=mu.device)
         z = mu + torch.exp(0.5 * logvar) * eps  # (S, B, Z)
         y_hat = self.decode(z, self.past_features(values, mask))  # (S, B, T, D)
         return self.scaler.inverse(y_hat)
+
+    @property
+    def compute_dtype(self) -> torch.dtype:
+        """dtype of the per-sample decoder layers; everything else stays float32."""
+        return self.z_in.weight.dtype
+
+    def set_compute_dtype(self, dtype: torch.dtype) -> TrajectoryVAE:
+        """Run the per-sample decoder layers (most of the prediction's FLOPs) in `dtype`.
+
+        bfloat16 is ~3x faster on CPUs with AMX, at ~0.4 % relative rounding of the
+        standardised outputs; the encoder, scaling and outputs stay float32.
+        """
+        self.z_in.to(dtype)
+        self.head.to(dtype)
+        return self
 
     @property
     def noise_var(self) -> torch.Tensor:
