@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from datamodules import SimDataModule
-from tvae.predictor import PREDICTORS, Predictor, load_predictor
+from tvae.predictor import Predictor, load_predictor, predictor_from_module
 
 DTYPES = ("float32", "bfloat16")
 
@@ -31,8 +31,7 @@ def default_predictors() -> dict[str, Predictor]:
     for name, ci in (("tvae", False), ("tvae_ci", True)):
         module = TVAEModule(**dm.model_kwargs(), conditional_independence=ci)
         for dtype in DTYPES:
-            out[f"{name}/{dtype}"] = PREDICTORS["tvae"](dict(module.hparams),
-                                                       module.state_dict(), dtype=dtype)
+            out[f"{name}/{dtype}"] = predictor_from_module(module, dtype=dtype)
     return out
 
 

@@ -1,10 +1,10 @@
 # Entry point config of `tvae-train`: one group per concern, composed below.
 defaults:
   - data: sim
-  - model: tvae
+  - trainer: default
+  - model: tvae          # after trainer: a model may set trainer options (physics does)
   - callbacks: default
   - logger: mlflow
-  - trainer: default
   - paths: default
   - hydra: default
   - _self_

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import tvae
-from tvae.predictor import TVAEPredictor
+from tvae.predictor import predictor_from_module
 from tvae.train import train
 
 
@@ -37,7 +37,7 @@ def test_a_run_records_config_curves_checkpoint_and_figure(tiny_run):
     client, run = _only_run(tiny_run["root"])
     assert run.info.status == "FINISHED"
     assert run.info.run_name.startswith("tvae-sim-")
-    assert run.data.params["model/latent_dim"] == "8"
+    assert run.data.params["model/latent_dim"] == "64"
     assert run.data.params["data/simulator/physics/drag"] == "0.15"
     for name in ["val/loss", "val/kl", "val/nll", "val/err_mean", "val/err_h10", "train/loss"]:
         assert len(client.get_metric_history(run.info.run_id, name)) == 2, name  # per epoch
@@ -50,7 +50,7 @@ def test_a_run_records_config_curves_checkpoint_and_figure(tiny_run):
     assert best == tiny_run["ckpt"].resolve() and best.is_file()
     # checkpoint hyperparameters are primitives: loads with weights_only
     hp = torch.load(best, weights_only=True)["hyper_parameters"]
-    assert hp["encoder_hidden"] == [32] and isinstance(hp["loc"], list)
+    assert hp["encoder_hidden"] == [512, 128] and isinstance(hp["loc"], list)
     assert tiny_run["metrics"]["best/val/loss"] == pytest.approx(run.data.metrics["val/loss"],
                                                                  rel=0.5)
 
@@ -93,7 +93,7 @@ def test_training_lowers_the_prediction_error(make_cfg, tmp_path):
     dm = hydra.utils.instantiate(cfg.data)
     dm.setup()
     untrained = hydra.utils.instantiate(cfg.model, **dm.model_kwargs())
-    before = _mean_future_error(TVAEPredictor(dict(untrained.hparams), untrained.state_dict()), dm)
+    before = _mean_future_error(predictor_from_module(untrained), dm)
     train(cfg)
     after = _mean_future_error(tvae.load_predictor(tmp_path / "run/checkpoints/best.ckpt"), dm)
     assert after < 0.3 * before, (before, after)

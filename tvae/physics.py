@@ -48,8 +48,8 @@ class BallPhysics:
 
         pos0, vel0: (..., 3) initial position (m) and velocity (m/s); any batch shape (flights,
         samples). Returns (..., n_steps, 3). Each output step takes `substeps` Runge-Kutta 4
-        steps; a bounce is applied at the end of the sub-step that crosses the plane, by
-        reflecting z about it.
+        steps; in a step that crosses the plane the ball flies to the contact point, bounces
+        (vz reversed, then the velocity scaled per axis) and flies the rest of the step.
         """
         pos = np.array(pos0, dtype=np.float64)
         vel = np.array(vel0, dtype=np.float64)
@@ -65,19 +65,39 @@ class BallPhysics:
         for step in range(n_steps):
             out[:, step] = pos
             for _ in range(substeps):
-                pos, vel = self._rk4(pos, vel, h, g)
-                hit = (pos[:, 2] < self.table_z) & (vel[:, 2] < 0) & (bounces < self.max_bounces)
+                new_pos, new_vel = self._rk4(pos, vel, h, g)
+                hit = (new_pos[:, 2] < self.table_z) & (new_vel[:, 2] < 0)
+                hit &= bounces < self.max_bounces
                 if hit.any():
-                    pos[hit, 2] = 2 * self.table_z - pos[hit, 2]
-                    vel[hit, 2] = -vel[hit, 2]
-                    vel[hit] *= bounce
+                    new_pos[hit], new_vel[hit] = self._bounce_step(pos[hit], vel[hit], h, g,
+                                                                   bounce)
                     bounces[hit] += 1
+                pos, vel = new_pos, new_vel
         return out.reshape(*batch, n_steps, 3)
+
+    def _bounce_step(
+        self, pos: np.ndarray, vel: np.ndarray, h: float, g: np.ndarray, bounce: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """A step of length h in which the ball reaches the table: fly to the contact (found by
+        linear interpolation of z, refined once), bounce, fly the rest of the step."""
+        z0 = pos[:, 2] - self.table_z
+        end, _ = self._rk4(pos, vel, h, g)
+        frac = np.clip(z0 / (z0 - (end[:, 2] - self.table_z)), 0.0, 1.0)
+        mid, _ = self._rk4(pos, vel, frac[:, None] * h, g)
+        # one secant refinement between the start and the first estimate
+        z_mid = mid[:, 2] - self.table_z
+        frac = np.clip(frac * z0 / np.where(z0 - z_mid != 0, z0 - z_mid, 1.0), 0.0, 1.0)
+        hc = frac[:, None] * h
+        cpos, cvel = self._rk4(pos, vel, hc, g)
+        cpos[:, 2] = self.table_z
+        cvel[:, 2] = -cvel[:, 2]
+        cvel = cvel * bounce
+        return self._rk4(cpos, cvel, h - hc, g)
 
     def _rk4(
         self, pos: np.ndarray, vel: np.ndarray, h: float, g: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """One classical Runge-Kutta step of (ẋ, v̇) = (v, a(v)); a depends on v only."""
+        """One classical Runge-Kutta step of (ẋ, v̇) = (v, a(v)); h a float or an (N, 1) array."""
         a1 = self._acceleration(vel, g)
         v2 = vel + 0.5 * h * a1
         a2 = self._acceleration(v2, g)

@@ -221,20 +221,24 @@ def _check_count(name: str, value: Any, minimum: int) -> int:
     return int(value)
 
 
-class TVAEPredictor(Predictor):
-    """TVAE: encode the past once, decode S latent samples in one batch."""
+class NetPredictor(Predictor):
+    """A neural model (TVAE, LSTM): its network's `sample` draws the trajectories."""
 
-    kind = "tvae"
-
-    def __init__(self, hparams: dict[str, Any], state_dict: dict[str, torch.Tensor],
+    def __init__(self, kind: str, hparams: dict[str, Any], state_dict: dict[str, torch.Tensor],
                  device: str | torch.device = "cpu", dtype: str = "float32") -> None:
+        from tvae.nets.lstm import RecurrentForecaster
         from tvae.nets.tvae import TrajectoryVAE
 
         super().__init__(hparams, device)
-        self.net = TrajectoryVAE.from_hparams(hparams)
+        self.kind = kind
+        net_class = {"tvae": TrajectoryVAE, "lstm": RecurrentForecaster}[kind]
+        self.net = net_class.from_hparams(hparams)
         self.net.load_state_dict(_strip_prefix(state_dict, "net."))
         self.net.to(self.device).eval()
-        self.net.set_compute_dtype(_COMPUTE_DTYPES[dtype])
+        if dtype != "float32":
+            if not hasattr(self.net, "set_compute_dtype"):
+                raise ValueError(f"dtype={dtype!r} is only available for tvae models")
+            self.net.set_compute_dtype(_COMPUTE_DTYPES[dtype])
 
     def _sample(self, values, mask, n_samples, generator):
         return self.net.sample(values, mask, n_samples, generator)
@@ -243,11 +247,43 @@ class TVAEPredictor(Predictor):
         return self.net.noise_var.detach().double().cpu().numpy()
 
 
+class PhysicsPredictor(Predictor):
+    """The physics baseline: needs at least degree + 1 observations (3 by default)."""
+
+    kind = "physics"
+
+    def __init__(self, hparams: dict[str, Any], device: str | torch.device = "cpu") -> None:
+        from tvae.models.physics_module import forecaster_from_hparams
+
+        super().__init__(hparams, device)
+        self.forecaster = forecaster_from_hparams(hparams)
+
+    def _sample(self, values, mask, n_samples, generator):
+        return self.forecaster.sample(values, mask, n_samples, generator)
+
+    def _noise_var(self) -> np.ndarray:
+        return np.full(3, self.hparams["noise_std"] ** 2)
+
+
 def _strip_prefix(state_dict: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
     return {k[len(prefix):]: v for k, v in state_dict.items() if k.startswith(prefix)}
 
 
-PREDICTORS: dict[str, type[Predictor]] = {"tvae": TVAEPredictor}
+def _make_predictor(kind: str, hp: dict, state_dict: dict, device, dtype: str) -> Predictor:
+    if kind == "physics":
+        if dtype != "float32":
+            raise ValueError(f"dtype={dtype!r} is only available for tvae models")
+        return PhysicsPredictor(hp, device)
+    return NetPredictor(kind, hp, state_dict, device, dtype)
+
+
+def predictor_from_module(module: Any, device: str | torch.device = "cpu",
+                          dtype: str = "float32") -> Predictor:
+    """Predictor of an in-memory model (a `ForecastModule`), as its checkpoint would give."""
+    return _make_predictor(module.kind, dict(module.hparams), module.state_dict(), device, dtype)
+
+
+KINDS = ("tvae", "lstm", "physics")
 _COMPUTE_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
@@ -263,13 +299,13 @@ def load_predictor(
         raise ValueError(f"dtype must be one of {sorted(_COMPUTE_DTYPES)}, got {dtype!r}")
     ckpt = read_checkpoint(path)
     kind = ckpt["tvae_format"].get("kind")
-    if kind not in PREDICTORS:
-        raise ValueError(f"{path}: unknown model kind {kind!r} (known: {sorted(PREDICTORS)})")
+    if kind not in KINDS:
+        raise ValueError(f"{path}: unknown model kind {kind!r} (known: {', '.join(KINDS)})")
     hp = ckpt["hyper_parameters"]
     missing = [k for k in ("n_steps", "dim", "dt") if k not in hp]
     if missing:
         raise ValueError(f"{path}: checkpoint hyperparameters lack {missing}")
     try:
-        return PREDICTORS[kind](hp, ckpt["state_dict"], device, dtype)
+        return _make_predictor(kind, hp, ckpt["state_dict"], device, dtype)
     except (KeyError, RuntimeError) as exc:
         raise ValueError(f"{path}: checkpoint does not match its {kind} model: {exc}") from None

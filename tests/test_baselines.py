@@ -1,0 +1,160 @@
+"""The two baselines: recursive LSTM and physics, behind the same predictor contract."""
+
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+import tvae
+from datamodules.simulator import BallSimulator
+from tvae.nets.lstm import RecurrentForecaster
+from tvae.physics import BallPhysics
+from tvae.physics_fit import fit_ball_physics, posterior_states
+from tvae.predictor import PhysicsPredictor, predictor_from_module
+from tvae.train import train
+
+PHYSICS = BallPhysics(drag=0.12, bounce=(0.85, 0.9, 0.8), table_z=0.3)
+
+
+def _physics_hparams(**kw):
+    hp = {"n_steps": 216, "dim": 3, "dt": 1 / 180, "drag": PHYSICS.drag,
+          "bounce": list(PHYSICS.bounce), "table_z": PHYSICS.table_z, "max_bounces": 1,
+          "n_fit": 30, "degree": 2, "prior_var": 100.0, "noise_std": 0.01}
+    return {**hp, **kw}
+
+
+def test_parameter_fit_recovers_the_simulator():
+    flights = BallSimulator(physics=PHYSICS).simulate(300, seed=0)  # 1 cm noise
+    fitted = fit_ball_physics([(f.times, f.positions) for f in flights])
+    assert fitted.drag == pytest.approx(PHYSICS.drag, rel=0.05)
+    np.testing.assert_allclose(fitted.bounce, PHYSICS.bounce, atol=0.025)
+    assert fitted.table_z == pytest.approx(PHYSICS.table_z, abs=0.005)
+
+
+def test_parameter_fit_needs_bounces():
+    flat = [(np.arange(5) * 0.01, np.zeros((5, 3)))]
+    with pytest.raises(ValueError, match="cannot fit the ball model"):
+        fit_ball_physics(flat)
+
+
+def test_polynomial_posterior_recovers_a_known_state():
+    t = np.arange(30) / 180
+    pos0, vel0, acc = np.array([0.1, 0.2, 0.3]), np.array([1.0, -2.0, 3.0]), np.array([0, 0, -9.8])
+    y = pos0 + vel0 * t[:, None] + 0.5 * acc * t[:, None] ** 2
+    p, v = posterior_states(t, y, 0.0, 2, 100.0, 1e-4, 500, np.random.default_rng(0))
+    np.testing.assert_allclose(p.mean(0), pos0, atol=1e-4)
+    np.testing.assert_allclose(v.mean(0), vel0, atol=3e-3)
+    # with realistic noise the posterior is wider but centred
+    p, v = posterior_states(t, y, 0.0, 2, 100.0, 0.01, 4000, np.random.default_rng(1))
+    assert 0.002 < p.std(0).mean() < 0.02 and 0.05 < v.std(0).mean() < 0.5
+
+
+def test_physics_predictor_matches_noise_free_flights():
+    flights = BallSimulator(physics=PHYSICS, noise_std=0.0).simulate(10, seed=2)
+    p = PhysicsPredictor(_physics_hparams(degree=3, noise_std=1e-4))
+    for f in flights:
+        fc = p.predict(f.times[:30], f.positions[:30], f.times[30:], n_samples=8, seed=0)
+        err = np.linalg.norm(fc.mean - f.positions[30:], axis=1)
+        assert err.max() < 0.01, err.max()  # a bounce and ~1 s of flight later
+
+
+def test_physics_predictor_needs_enough_observations():
+    f = BallSimulator().simulate(1, seed=0)[0]
+    p = PhysicsPredictor(_physics_hparams())
+    with pytest.raises(ValueError, match="at least 3 observations"):
+        p.predict(f.times[:2], f.positions[:2], f.times[10:20])
+    with pytest.raises(ValueError, match="at least 3 observations"):
+        p.predict(np.empty(0), np.empty((0, 3)), f.times[10:20], t_start=0.0)
+    fc = p.predict(f.times[:3], f.positions[:3], f.times[10:20])
+    assert fc.mean.shape == (10, 3)
+
+
+def _lstm_batch(values, cut):
+    mask = torch.ones(values.shape[:2], dtype=torch.bool)
+    return values, mask & (torch.arange(values.shape[1]) < cut)
+
+
+def test_lstm_rollout_shapes_feeds_the_past_and_is_seeded():
+    torch.manual_seed(0)
+    net = RecurrentForecaster(n_steps=20, dim=3, hidden_size=8).eval()
+    values, given = _lstm_batch(torch.randn(2, 20, 3), 5)
+    a = net.sample(values, given, 4, torch.Generator().manual_seed(1))
+    b = net.sample(values, given, 4, torch.Generator().manual_seed(1))
+    assert a.shape == (4, 2, 20, 3)
+    torch.testing.assert_close(a, b)
+    # the future depends on the given past, not on the hidden future values
+    changed = values.clone()
+    changed[:, 10:] += 100.0
+    c = net.sample(changed, given, 4, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a, c)
+
+
+@pytest.fixture(scope="module")
+def lstm_run(tmp_path_factory):
+    from tests.conftest import compose_config
+
+    root = tmp_path_factory.mktemp("lstm")
+    cfg = compose_config(root, [
+        "model=lstm", "debug=tiny", "logger=none", "test=false", "data.n_train=300",
+        "data.n_test=30", "data.horizon=0.5", "data.simulator.duration=0.5",
+        "data.windows_per_epoch=2048", "data.batch_size=64", "model.hidden_size=64",
+        "model.lr=3e-3", "trainer.max_epochs=12"])
+    import hydra
+
+    dm = hydra.utils.instantiate(cfg.data)
+    dm.setup()
+    untrained = hydra.utils.instantiate(cfg.model, **dm.model_kwargs())
+    train(cfg)
+    return {"dm": dm, "untrained": predictor_from_module(untrained),
+            "trained": tvae.load_predictor(root / "run/checkpoints/best.ckpt"), "root": root}
+
+
+def _future_errors(predictor, flights, n_given=30):
+    errs = [np.linalg.norm(predictor.predict(f.times[:n_given], f.positions[:n_given],
+                                             f.times[n_given:], seed=0).mean
+                           - f.positions[n_given:], axis=1) for f in flights]
+    return np.stack(errs)  # (flights, future steps)
+
+
+def test_lstm_learns_and_its_recursive_error_grows_with_the_horizon(lstm_run):
+    flights = lstm_run["dm"].test_flights
+    before = _future_errors(lstm_run["untrained"], flights).mean()
+    err = _future_errors(lstm_run["trained"], flights)
+    assert err.mean() < 0.3 * before, (before, err.mean())
+    per_step = err.mean(0)
+    assert per_step[-10:].mean() > 2 * per_step[:5].mean()  # cumulative error
+    assert np.corrcoef(np.arange(len(per_step)), per_step)[0, 1] > 0.8
+
+
+def test_physics_trains_through_the_same_path(make_cfg, tmp_path):
+    cfg = make_cfg("model=physics", "debug=tiny", "data.n_train=60")
+    metrics = train(cfg)
+    assert metrics["test/err_given30"] < 0.3
+    p = tvae.load_predictor(tmp_path / "run/checkpoints/best.ckpt")
+    assert isinstance(p, PhysicsPredictor)
+    # the fitted parameters (not the config's) are in the checkpoint
+    hp = torch.load(tmp_path / "run/checkpoints/best.ckpt", weights_only=True)["hyper_parameters"]
+    assert hp["fit_parameters"] is False and 0.08 < hp["drag"] < 0.25
+    assert abs(hp["table_z"]) < 0.02
+
+
+def test_all_three_models_load_in_a_fresh_process(tiny_run, lstm_run, make_cfg, tmp_path):
+    train(make_cfg("model=physics", "debug=tiny", "logger=none", "test=false"))
+    ckpts = [tiny_run["ckpt"], lstm_run["root"] / "run/checkpoints/best.ckpt",
+             tmp_path / "run/checkpoints/best.ckpt"]
+    code = textwrap.dedent(f"""
+        import numpy as np, tvae
+        from datamodules.simulator import BallSimulator
+        f = BallSimulator(duration=0.5).simulate(1, seed=0)[0]
+        for path in {[str(c) for c in ckpts]!r}:
+            p = tvae.load_predictor(path)
+            out = p.predict(f.times[:30], f.positions[:30], f.times[30:40], n_samples=5)
+            assert out.mean.shape == (10, 3) and np.isfinite(out.cov).all()
+            print(p.kind)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["tvae", "lstm", "physics"]

@@ -1,0 +1,118 @@
+"""Scoring predictors on held-out flights, the paper's way, through `Predictor` only.
+
+Every metric compares the forecast for the observed future of each flight given its first n
+observations: Euclidean error of the predicted mean, Gaussian log-likelihood of each observed
+position under N(mean, cov + sensor noise), and calibration (coverage of 1σ / 2σ regions).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from tvae.predictor import Forecast, Predictor
+
+# Nominal coverage of a calibrated Gaussian: per-axis ±kσ intervals and 3-D Mahalanobis balls.
+NOMINAL = {"axis_1sigma": 0.6827, "axis_2sigma": 0.9545, "ball_1sigma": 0.1987,
+           "ball_2sigma": 0.7385}
+
+
+@dataclass
+class FutureScores:
+    """Per future observation of every flight, given n observations (ragged → flat arrays)."""
+
+    step: np.ndarray  # (M,) steps ahead of the last given observation, 1 = next
+    error: np.ndarray  # (M,) Euclidean error of the mean (data units)
+    loglik: np.ndarray  # (M,) log N(y | mean, cov + noise)
+    mahalanobis2: np.ndarray  # (M,) squared Mahalanobis distance under cov + noise
+    z: np.ndarray  # (M, D) per-axis standardised residuals
+
+
+def score_forecast(forecast: Forecast, truth: np.ndarray, first_step: int = 1) -> FutureScores:
+    """Scores of one forecast against the observed positions `truth` (K, D) at its times."""
+    resid = truth - forecast.mean  # (K, D)
+    cov = forecast.cov + np.diag(forecast.noise_var)  # (K, D, D)
+    chol = np.linalg.cholesky(cov)
+    white = np.linalg.solve(chol, resid[..., None])[..., 0]  # (K, D)
+    maha2 = (white**2).sum(-1)
+    logdet = 2 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(-1)
+    dim = truth.shape[1]
+    loglik = -0.5 * (maha2 + logdet + dim * np.log(2 * np.pi))
+    z = resid / np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
+    step = first_step + np.arange(len(truth))
+    return FutureScores(step, np.linalg.norm(resid, axis=1), loglik, maha2, z)
+
+
+def concat(scores: Sequence[FutureScores]) -> FutureScores:
+    return FutureScores(*(np.concatenate([getattr(s, f) for s in scores])
+                          for f in ("step", "error", "loglik", "mahalanobis2", "z")))
+
+
+def coverage(scores: FutureScores) -> dict[str, float]:
+    """Fraction of future observations inside the 1σ / 2σ regions (see NOMINAL)."""
+    return {
+        "axis_1sigma": float((np.abs(scores.z) <= 1).mean()),
+        "axis_2sigma": float((np.abs(scores.z) <= 2).mean()),
+        "ball_1sigma": float((scores.mahalanobis2 <= 1).mean()),
+        "ball_2sigma": float((scores.mahalanobis2 <= 4).mean()),
+    }
+
+
+def forecast_flights(
+    predictor: Predictor,
+    flights: Sequence[tuple[np.ndarray, np.ndarray]],
+    n_given: int,
+    n_samples: int,
+    seed: int = 0,
+    batch_size: int = 64,
+) -> FutureScores:
+    """Predict every flight's observed future within the horizon from its first `n_given`
+    observations (flights too short for that are skipped) and score it."""
+    queries = []
+    for times, pos in flights:
+        keep = np.isfinite(pos).all(axis=1)
+        times, pos = times[keep], pos[keep]
+        inside = times <= times[0] + predictor.horizon
+        times, pos = times[inside], pos[inside]
+        if len(times) > n_given:
+            queries.append((times, pos))
+    if not queries:
+        raise ValueError(f"no flight has more than n = {n_given} observations inside the horizon")
+    scores = []
+    for start in range(0, len(queries), batch_size):
+        chunk = queries[start:start + batch_size]
+        forecasts = predictor.predict_batch(
+            [t[:n_given] for t, _ in chunk], [p[:n_given] for _, p in chunk],
+            [t[n_given:] for t, _ in chunk], n_samples=n_samples, seed=seed + start,
+            t_start=[t[0] for t, _ in chunk])
+        scores += [score_forecast(f, p[n_given:]) for f, (_, p) in zip(forecasts, chunk,
+                                                                       strict=True)]
+    return concat(scores)
+
+
+def by_step(scores: FutureScores, max_step: int) -> dict[str, np.ndarray]:
+    """Mean and std of the error per step ahead (1 … max_step), and the count behind each."""
+    steps = np.arange(1, max_step + 1)
+    mean, std, count = (np.full(max_step, np.nan) for _ in range(3))
+    for i, s in enumerate(steps):
+        e = scores.error[scores.step == s]
+        count[i] = len(e)
+        if len(e):
+            mean[i], std[i] = e.mean(), e.std()
+    return {"step": steps, "mean": mean, "std": std, "count": count}
+
+
+def latency_ms(predictor: Predictor, times: np.ndarray, obs: np.ndarray, pred_times: np.ndarray,
+               n_samples: int, calls: int) -> dict[str, float]:
+    """Median and p99 wall time of single predictions (ms)."""
+    for _ in range(min(10, calls)):
+        predictor.predict(times, obs, pred_times, n_samples=n_samples)
+    out = np.empty(calls)
+    for i in range(calls):
+        start = time.perf_counter()
+        predictor.predict(times, obs, pred_times, n_samples=n_samples)
+        out[i] = time.perf_counter() - start
+    return {"median": float(np.median(out) * 1e3), "p99": float(np.percentile(out, 99) * 1e3)}

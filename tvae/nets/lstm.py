@@ -1,0 +1,104 @@
+"""LSTM baseline: next-step prediction, trained with teacher forcing, predicting recursively.
+
+Shapes: B trajectories, S samples, T grid steps, D dimensions. Positions in and out in data
+units; standardised inside. Step t's input is the observation at t-1 and its mask flag (zeros
+with flag 0 when unobserved, and before the first step); its output, added to that input, is
+the prediction of step t.
+At prediction time the given observations are fed as in training; after the last one the model
+feeds back its own prediction plus Gaussian noise at the learned noise scale, one step at a time:
+the recursion whose errors accumulate, which is what this baseline is here to show.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from tvae.nets.common import Standardizer
+
+
+class RecurrentForecaster(nn.Module):
+    def __init__(
+        self,
+        n_steps: int,
+        dim: int,
+        hidden_size: int = 128,
+        num_layers: int = 1,
+        loc: Sequence[float] | None = None,
+        scale: Sequence[float] | None = None,
+    ) -> None:
+        super().__init__()
+        self.n_steps, self.dim = n_steps, dim
+        self.scaler = Standardizer(dim, loc, scale)
+        self.lstm = nn.LSTM(dim + 1, hidden_size, num_layers, batch_first=True)
+        self.out = nn.Linear(hidden_size, dim)
+        self.log_noise = nn.Parameter(torch.zeros(dim))
+
+    @classmethod
+    def from_hparams(cls, hp: dict) -> RecurrentForecaster:
+        return cls(n_steps=hp["n_steps"], dim=hp["dim"], hidden_size=hp["hidden_size"],
+                   num_layers=hp["num_layers"], loc=hp["loc"], scale=hp["scale"])
+
+    def _shifted_inputs(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(B, T, D), (B, T) → (B, T, D+1): step t holds observation t-1 and its flag."""
+        m = mask.to(values.dtype)[..., None]
+        x = torch.cat([self.scaler.forward(values) * m, m], dim=-1)
+        return torch.cat([torch.zeros_like(x[:, :1]), x[:, :-1]], dim=1)
+
+    def loss_terms(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Teacher-forced Gaussian NLL of every observed step of the window, per trajectory."""
+        values, mask = batch["values"], batch["mask"]
+        inputs = self._shifted_inputs(values, mask)
+        h, _ = self.lstm(inputs)
+        y_hat = self._predict(inputs, h)  # (B, T, D), standardised
+        sq = (self.scaler.forward(values) - y_hat) ** 2 * torch.exp(-self.log_noise)
+        per_step = 0.5 * (sq + self.log_noise + math.log(2 * math.pi)).sum(-1)
+        nll = (per_step * mask.to(per_step.dtype)).sum(-1).mean()
+        return {"loss": nll, "nll": nll}
+
+    @torch.no_grad()
+    def sample(
+        self,
+        values: torch.Tensor,
+        mask: torch.Tensor,
+        n_samples: int,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """(B, T, D) + (B, T) given past → (S, B, T, D) recursive roll-outs in data units.
+
+        Up to a trajectory's last given step its inputs are as in training (observations, or
+        zeros with flag 0 where missing); after it, each step's sample is the next input.
+        Steps whose inputs are all known are run in one LSTM call, the rest one step at a time.
+        """
+        batch, T = mask.shape
+        steps = torch.arange(T, device=mask.device)
+        last = torch.where(mask, steps, -1).max(dim=1).values.repeat(n_samples)  # (S·B,)
+        x = self._shifted_inputs(values, mask).repeat(n_samples, 1, 1)  # (S·B, T, D+1)
+        noise_std = torch.exp(0.5 * self.log_noise)
+        out = torch.empty(x.shape[0], T, self.dim, device=x.device)  # (S·B, T, D)
+        known = min(int(last.min()) + 2, T)  # inputs of steps < known need no feedback
+        h, state = self.lstm(x[:, :known])
+        out[:, :known] = self._draw(self._predict(x[:, :known], h), noise_std, generator)
+        for t in range(known, T):
+            fed = torch.cat([out[:, t - 1], torch.ones_like(out[:, t - 1, :1])], dim=-1)
+            inp = torch.where((t - 1 > last)[:, None], fed, x[:, t])  # (S·B, D+1)
+            h, state = self.lstm(inp[:, None], state)
+            out[:, t] = self._draw(self._predict(inp, h[:, 0]), noise_std, generator)
+        return self.scaler.inverse(out).unflatten(0, (n_samples, batch))
+
+    def _predict(self, inputs: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """Next position = previous input position + a learned increment (standardised)."""
+        return inputs[..., : self.dim] + self.out(h)
+
+    @staticmethod
+    def _draw(mean: torch.Tensor, std: torch.Tensor, generator: torch.Generator | None):
+        eps = torch.randn(mean.shape, generator=generator, device=mean.device)
+        return mean + std * eps
+
+    @property
+    def noise_var(self) -> torch.Tensor:
+        """Learned one-step noise variance per axis (D,), in data units squared."""
+        return torch.exp(self.log_noise) * self.scaler.scale**2
