@@ -7,7 +7,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 TORCH   ?= torch==2.13.0
 
-.PHONY: setup train test test-slow lint bench ui clean
+.PHONY: setup train test test-slow lint bench ui clean paper-sim
 
 setup: $(STAMP)
 
@@ -32,6 +32,11 @@ test-slow: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+
+# the paper's simulated comparison: train the four models, then one table + figures
+paper-sim: $(STAMP)
+	$(BIN)/tvae-train -m experiment=paper_sim model=tvae,tvae_ci,lstm,physics $(ARGS)
+	$(BIN)/tvae-compare experiment_tag=paper_sim
 
 bench: $(STAMP)
 	$(BIN)/python bench/latency.py $(ARGS)

@@ -23,6 +23,8 @@ DTYPES = ("float32", "bfloat16")
 
 def default_predictors() -> dict[str, Predictor]:
     """Default-size models as `tvae-train` builds them (weights do not change the timing)."""
+    from tvae.models.lstm_module import LSTMModule
+    from tvae.models.physics_module import PhysicsModule
     from tvae.models.tvae_module import TVAEModule
 
     dm = SimDataModule(n_train=20, n_test=2)
@@ -32,6 +34,8 @@ def default_predictors() -> dict[str, Predictor]:
         module = TVAEModule(**dm.model_kwargs(), conditional_independence=ci)
         for dtype in DTYPES:
             out[f"{name}/{dtype}"] = predictor_from_module(module, dtype=dtype)
+    out["lstm"] = predictor_from_module(LSTMModule(**dm.model_kwargs()))
+    out["physics"] = predictor_from_module(PhysicsModule(**dm.model_kwargs()))
     return out
 
 
@@ -69,9 +73,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    predictors = {
-        f"{c}/{dtype}": load_predictor(c, dtype=dtype) for c in args.ckpt for dtype in DTYPES
-    } or default_predictors()
+    predictors = {}
+    for c in args.ckpt:
+        p = load_predictor(c)
+        predictors[f"{p.kind}:{c}"] = p
+        if p.kind == "tvae":
+            predictors[f"{p.kind}/bfloat16:{c}"] = load_predictor(c, dtype="bfloat16")
+    predictors = predictors or default_predictors()
     print(f"torch {torch.__version__}, {args.threads} thread(s), {args.samples} samples, "
           f"{args.given} given observations, {args.calls} calls")
     for name, p in predictors.items():

@@ -48,3 +48,37 @@ def plot_predictions(
         fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
+def plot_error_vs_horizon(results: dict[str, dict]) -> plt.Figure:
+    """Mean ± std of the error against the time predicted ahead (paper, Fig. 5)."""
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for name, r in results.items():
+        h = r["horizon"]
+        ahead = np.asarray(h["step"]) * r["dt"]
+        mean = np.asarray(h["mean"], dtype=float)
+        std = np.asarray(h["std"], dtype=float)
+        ax.plot(ahead, mean, label=name)
+        ax.fill_between(ahead, mean - std, mean + std, alpha=0.2)
+    n_given = next(iter(results.values()))["n_given"]
+    ax.set_xlabel("time predicted ahead of the last given observation (s)")
+    ax.set_ylabel("error of the predicted mean (m)")
+    ax.set_title(f"Error vs prediction horizon, {n_given} given observations (mean ± std)")
+    ax.set_ylim(bottom=0)
+    ax.legend()
+    fig.tight_layout()
+    return fig
+
+
+def plot_error_vs_given(results: dict[str, dict]) -> plt.Figure:
+    """Mean future error against the number of given observations (paper, Fig. 6)."""
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for name, r in results.items():
+        ax.plot(r["vs_given"]["n"], r["vs_given"]["error"], marker=".", label=name)
+    ax.set_xlabel("number of given observations")
+    ax.set_ylabel("mean error over the observed future (m)")
+    ax.set_title("Error vs number of given observations")
+    ax.set_ylim(bottom=0)
+    ax.legend()
+    fig.tight_layout()
+    return fig

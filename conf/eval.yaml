@@ -1,0 +1,19 @@
+# `tvae-eval ckpt=<checkpoint path>` or `tvae-eval run_id=<MLflow run id>`: the paper's
+# metrics on a test set.
+defaults:
+  - data: sim
+  - paths: default
+  - hydra: default
+  - _self_
+
+task_name: eval
+ckpt: null                  # checkpoint path ...
+run_id: null                # ... or MLflow run id (its best checkpoint)
+tracking_uri: sqlite:///${paths.root_dir}/mlruns/mlflow.db
+n_given: 30                 # observations given for the error-vs-horizon curve and likelihood
+given: null                 # for the error-vs-given curve; null = 5, 10, 15, ... < horizon
+n_samples: 30
+seed: 0
+latency_calls: 200
+output_dir: ${hydra:runtime.output_dir}
+log_to_mlflow: true         # metrics and files into the model's run (or a new "eval" run)
