@@ -15,5 +15,5 @@ given: null                 # for the error-vs-given curve; null = 5, 10, 15, ..
 n_samples: 30
 seed: 0
 latency_calls: 200
-output_dir: ${hydra:runtime.output_dir}
+output_dir: ${paths.output_dir}
 log_to_mlflow: true         # metrics and files into the model's run (or a new "eval" run)

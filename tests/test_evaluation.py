@@ -1,0 +1,155 @@
+"""Evaluation metrics on predictions with known answers, and the eval / compare entry points."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from omegaconf import open_dict
+
+from tvae import evaluation as ev
+from tvae.eval import compare, evaluate, evaluate_predictor
+from tvae.predictor import Forecast, Predictor
+
+
+def _forecast(mean, cov, noise=1e-12):
+    k, d = mean.shape
+    return Forecast(np.arange(k) * 0.01, mean, cov, np.zeros((2, k, d)), np.full(d, noise))
+
+
+def test_perfect_prediction_has_zero_error():
+    truth = np.random.default_rng(0).normal(size=(20, 3))
+    s = ev.score_forecast(_forecast(truth, np.tile(np.eye(3) * 1e-4, (20, 1, 1))), truth)
+    np.testing.assert_allclose(s.error, 0.0, atol=1e-12)
+    np.testing.assert_array_equal(s.step, np.arange(1, 21))
+
+
+def test_shifted_mean_gives_the_expected_error_and_likelihood():
+    truth = np.zeros((5, 3))
+    mean = np.tile([0.03, 0.04, 0.0], (5, 1))
+    cov = np.tile(np.diag([0.01, 0.02, 0.03]) ** 2, (5, 1, 1))
+    s = ev.score_forecast(_forecast(mean, cov), truth)
+    np.testing.assert_allclose(s.error, 0.05)
+    var = np.array([0.01, 0.02, 0.03]) ** 2
+    expected = -0.5 * (np.sum(np.array([0.03, 0.04, 0]) ** 2 / var)
+                       + np.log(var).sum() + 3 * np.log(2 * np.pi))
+    np.testing.assert_allclose(s.loglik, expected)
+    np.testing.assert_allclose(s.mahalanobis2, 9 + 4)
+
+
+def test_samples_from_the_true_gaussian_are_calibrated():
+    rng = np.random.default_rng(1)
+    k = 20000
+    a = rng.normal(size=(3, 3))
+    cov = a @ a.T + np.eye(3) * 0.1
+    truth = rng.multivariate_normal(np.zeros(3), cov, size=k)
+    s = ev.score_forecast(_forecast(np.zeros((k, 3)), np.tile(cov, (k, 1, 1))), truth)
+    got = ev.coverage(s)
+    for name, nominal in ev.NOMINAL.items():
+        assert got[name] == pytest.approx(nominal, abs=0.015), name
+    # an over-confident model (cov / 4) covers far less
+    s = ev.score_forecast(_forecast(np.zeros((k, 3)), np.tile(cov / 4, (k, 1, 1))), truth)
+    assert ev.coverage(s)["axis_1sigma"] < 0.45
+
+
+class LinePredictor(Predictor):
+    """Extrapolates the line through the first and last given grid steps: exact on lines."""
+
+    kind = "line"
+
+    def _sample(self, values, mask, n_samples, generator):
+        import torch
+
+        out = []
+        for v, m in zip(values, mask, strict=True):
+            idx = torch.nonzero(m)[:, 0]
+            i, j = int(idx[0]), int(idx[-1])
+            slope = (v[j] - v[i]) / (j - i)
+            out.append(v[i] + slope * (torch.arange(len(m))[:, None] - i))
+        return torch.stack(out)[None].repeat(n_samples, 1, 1, 1)
+
+    def _noise_var(self):
+        return np.full(3, 1e-6)
+
+
+def _line_flights(n=6, steps=50, dt=0.01):
+    rng = np.random.default_rng(0)
+    t = np.arange(steps) * dt
+    return [(5.0 + t, rng.normal(size=3) + rng.normal(size=3) * t[:, None]) for _ in range(n)]
+
+
+def test_forecast_flights_and_curves_on_an_exact_model():
+    p = LinePredictor({"n_steps": 50, "dim": 3, "dt": 0.01})
+    s = ev.forecast_flights(p, _line_flights(), n_given=10, n_samples=4)
+    assert len(s.error) == 6 * 40
+    np.testing.assert_allclose(s.error, 0.0, atol=1e-5)
+    curve = ev.by_step(s, 40)
+    assert curve["count"].tolist() == [6] * 40
+    with pytest.raises(ValueError, match="no flight has more than"):
+        ev.forecast_flights(p, _line_flights(), n_given=50, n_samples=4)
+
+
+def test_evaluate_predictor_checks_the_data(make_cfg):
+    cfg = make_cfg("ckpt=x", config_name="eval")
+    p = LinePredictor({"n_steps": 50, "dim": 3, "dt": 0.01})
+    flights2d = [(t, x[:, :2]) for t, x in _line_flights()]
+    with pytest.raises(ValueError, match="D = 2"):
+        evaluate_predictor(p, flights2d, cfg)
+    with open_dict(cfg):
+        cfg.n_given = 60
+    with pytest.raises(ValueError, match="n_given=60"):
+        evaluate_predictor(p, _line_flights(), cfg)
+
+
+def _eval_overrides(tmp_path):
+    return ["data.n_train=20", "data.n_test=6", "given=[5,10,30]", "latency_calls=5",
+            f"tracking_uri=sqlite:///{tmp_path}/mlruns/mlflow.db"]
+
+
+def test_eval_end_to_end_logs_to_the_models_run(tiny_run, make_cfg, tmp_path):
+    import mlflow
+
+    uri = f"sqlite:///{tiny_run['root']}/mlruns/mlflow.db"
+    cfg = make_cfg(f"ckpt={tiny_run['ckpt']}", *_eval_overrides(tmp_path)[:-1],
+                   f"tracking_uri={uri}", config_name="eval")
+    result = evaluate(cfg)
+    out = Path(cfg.output_dir)
+    for name in ("results.json", "table.md", "error_vs_horizon.png", "error_vs_given.png",
+                 "tvae_error_vs_horizon.csv", "tvae_error_vs_given.csv"):
+        assert (out / name).is_file(), name
+    assert json.loads((out / "results.json").read_text())["tvae"]["vs_given"]["n"] == [5, 10, 30]
+    assert result["error_mean"] > 0 and 0 <= result["coverage"]["axis_1sigma"] <= 1
+    client = mlflow.MlflowClient(uri)
+    run = client.search_runs([client.get_experiment_by_name("train").experiment_id])[0]
+    metrics = client.get_run(run.info.run_id).data.metrics
+    assert metrics["eval/error_given30"] == pytest.approx(result["vs_given"]["error"][2])
+
+
+def test_compare_two_runs_makes_one_table_and_shared_figures(tiny_run, make_cfg, tmp_path):
+    from tvae.train import train
+
+    physics_cfg = make_cfg("model=physics", "debug=tiny", "logger=none", "test=false")
+    train(physics_cfg)
+    physics_ckpt = Path(physics_cfg.paths.output_dir) / "checkpoints/best.ckpt"
+    cfg = make_cfg(f"+models.tvae={tiny_run['ckpt']}", f"+models.physics={physics_ckpt}",
+                   *_eval_overrides(tmp_path), config_name="compare")
+    with open_dict(cfg):
+        cfg.output_dir = str(tmp_path / "cmp")
+    results = compare(cfg)
+    assert list(results) == ["tvae", "physics"]
+    table = (tmp_path / "cmp" / "table.md").read_text()
+    assert "| tvae |" in table and "| physics |" in table
+    assert (tmp_path / "cmp" / "error_vs_horizon.png").stat().st_size > 10_000
+
+
+def test_unknown_model_references_are_clear_errors(make_cfg, tmp_path):
+    cfg = make_cfg("run_id=0123456789abcdef", *_eval_overrides(tmp_path), config_name="eval")
+    with pytest.raises(ValueError, match="neither a checkpoint file nor an MLflow run id"):
+        evaluate(cfg)
+    cfg = make_cfg(*_eval_overrides(tmp_path), config_name="eval")
+    with pytest.raises(ValueError, match="exactly one model"):
+        evaluate(cfg)
+    cfg = make_cfg("experiment_tag=nothing-here", *_eval_overrides(tmp_path),
+                   config_name="compare")
+    with pytest.raises(ValueError, match="no finished run tagged"):
+        compare(cfg)
