@@ -21,6 +21,8 @@ seed: 42
 ckpt_path: null
 # the value `main` returns (what sweeps optimise): best value of the checkpoint monitor
 optimized_metric: ${callbacks.model_checkpoint.monitor}
+# in Optuna sweeps: failed trials allowed, as a fraction of hydra.sweeper.n_trials
+sweep_max_failure_rate: 0.5
 # evaluate the best checkpoint on the test set and log prediction plots after training
 test: true
 # number of test flights drawn in the logged prediction figure

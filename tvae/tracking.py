@@ -10,6 +10,23 @@ from lightning.pytorch.loggers import MLFlowLogger
 from omegaconf import DictConfig, OmegaConf
 
 
+def prepare_store(tracking_uri: str) -> None:
+    """Create (or migrate) a local sqlite MLflow store under a file lock, so that concurrent
+    processes starting on a fresh store (sweep workers) do not race on its schema."""
+    if not tracking_uri.startswith("sqlite:///"):
+        return
+    import fcntl
+
+    import mlflow
+
+    db = Path(tracking_uri.removeprefix("sqlite:///"))
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with open(db.with_name(db.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        mlflow.MlflowClient(tracking_uri).search_experiments(max_results=1)
+        fcntl.flock(lock, fcntl.LOCK_UN)
+
+
 def flatten(tree: Any, prefix: str = "") -> dict[str, str]:
     """Nested config → {"a/b/c": "value"} with every leaf as a string."""
     if isinstance(tree, dict):

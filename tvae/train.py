@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -18,9 +19,9 @@ import lightning as L
 import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
-from tvae.tracking import RunRecord
+from tvae.tracking import RunRecord, prepare_store
 
 log = logging.getLogger(__name__)
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "conf")
@@ -35,8 +36,20 @@ if not OmegaConf.has_resolver("tvae_root"):
     OmegaConf.register_new_resolver("tvae_root", repo_root)
 
 
+@dataclass
+class TrainingResult:
+    metrics: dict[str, float]
+    run_id: str | None
+    best_checkpoint: str | None
+
+
 def train(cfg: DictConfig) -> dict[str, float]:
     """Train (or resume) one model as configured; returns its final metrics as floats."""
+    return run_training(cfg).metrics
+
+
+def run_training(cfg: DictConfig) -> TrainingResult:
+    """`train`, also telling where the run and its best checkpoint are."""
     L.seed_everything(cfg.seed, workers=True)
     datamodule = hydra.utils.instantiate(cfg.data)
     datamodule.setup("fit")
@@ -70,7 +83,8 @@ def train(cfg: DictConfig) -> dict[str, float]:
             if best and logger is not None:
                 _log_prediction_figure(record, best, datamodule, cfg.get("plot_flights", 3))
         failed = False
-        return metrics
+        best = ckpt_cb.best_model_path if ckpt_cb is not None else ""
+        return TrainingResult(metrics, record.run_id, str(Path(best).resolve()) if best else None)
     finally:
         # checkpoints stay on disk either way; the MLflow run gets them and its true status
         record.log_checkpoints(ckpt_cb)
@@ -85,6 +99,7 @@ def _make_logger(cfg: DictConfig, model: Any, datamodule: Any,
     run_name = cfg.get("run_name") or (
         f"{model.model_name}-{datamodule.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     )
+    prepare_store(logger_cfg.tracking_uri)
     run_id = logger_cfg.get("run_id")
     if run_id is None and ckpt_path is not None:
         run_id = torch.load(ckpt_path, map_location="cpu", weights_only=True).get("mlflow_run_id")
@@ -120,8 +135,28 @@ def _floats(metrics: dict[str, Any]) -> dict[str, float]:
 
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="train")
 def main(cfg: DictConfig) -> float | None:
-    """Hydra entry point: returns the optimised metric (for sweeps)."""
-    metrics = train(cfg)
+    """Hydra entry point: returns the optimised metric (for sweeps).
+
+    Inside an Optuna sweep the MLflow run is tagged with study and trial; a failing trial is
+    marked failed and the sweep goes on, until the study's failure budget is spent.
+    """
+    from tvae.sweeps import current_trial
+
+    trial = current_trial()
+    if trial is not None:
+        with open_dict(cfg):
+            cfg.tags = {**(cfg.get("tags") or {}), "study": trial.study.study_name,
+                        "trial": trial.number}
+    try:
+        result = run_training(cfg)
+    except Exception:
+        if trial is not None:
+            log.exception("trial %d failed", trial.number)
+            trial.check_failure_budget(cfg.sweep_max_failure_rate)
+        raise
+    if trial is not None:
+        trial.record(result.run_id, result.best_checkpoint)
+    metrics = result.metrics
     value = metrics.get(f"best/{cfg.optimized_metric}", metrics.get(cfg.optimized_metric))
     log.info("%s = %s", cfg.optimized_metric, value)
     return value

@@ -5,3 +5,6 @@ sweep:
   subdir: ${hydra.job.num}
 job:
   chdir: false
+callbacks:
+  sweep_summary:
+    _target_: tvae.sweeps.SweepSummary

@@ -1,0 +1,19 @@
+# @package _global_
+# LSTM baseline: hidden size (powers of two) and depth.
+#   tvae-train -m hparams_search=lstm_sizes [data=...]
+defaults:
+  - override /model: lstm
+  - override /hydra/sweeper: tvae_optuna
+
+task_name: sweep_lstm_sizes
+optimized_metric: val/loss
+
+hydra:
+  mode: MULTIRUN
+  sweeper:
+    study_name: lstm_sizes
+    direction: minimize
+    n_trials: 12
+    params:
+      model.hidden_size: choice(32, 64, 128, 256, 512)
+      model.num_layers: choice(1, 2)
