@@ -7,7 +7,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 TORCH   ?= torch==2.13.0
 
-.PHONY: setup train test test-slow lint bench ui clean paper-sim
+.PHONY: setup train test test-slow lint bench ui clean paper-sim real-mpi
 
 setup: $(STAMP)
 
@@ -39,6 +39,16 @@ paper-sim: $(STAMP)
 	$(BIN)/tvae-train -m experiment=paper_sim model=tvae,tvae_ci,physics $(ARGS)
 	$(BIN)/tvae-train experiment=paper_sim model=lstm trainer.max_epochs=100 $(ARGS)
 	$(BIN)/tvae-compare experiment_tag=paper_sim
+
+# the MPI recordings: four models + a TVAE trained with missing/outlier augmentation; the
+# comparison and the robustness table (dropped / outlier observations in the given past)
+real-mpi: $(STAMP)
+	$(BIN)/tvae-train -m experiment=real_mpi model=tvae,tvae_ci,physics $(ARGS)
+	$(BIN)/tvae-train experiment=real_mpi model=tvae data.missing_rate=0.2 \
+	  data.outlier_rate=0.02 +tags.variant=tvae_aug $(ARGS)
+	$(BIN)/tvae-train experiment=real_mpi model=lstm trainer.max_epochs=100 $(ARGS)
+	$(BIN)/tvae-compare experiment_tag=real_mpi data=real \
+	  "robustness=[[0,0],[0.1,0],[0.3,0],[0,0.01],[0,0.05]]"
 
 bench: $(STAMP)
 	$(BIN)/python bench/latency.py $(ARGS)

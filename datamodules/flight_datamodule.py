@@ -10,6 +10,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset
 
 from datamodules.flights import Flight, GridFlights, position_stats
+from datamodules.loaders import load_flights
 from datamodules.simulator import BallSimulator
 from datamodules.windows import Augmentation, WindowSampler
 
@@ -101,6 +102,10 @@ class FlightDataModule(L.LightningDataModule):
         """(training flights incl. validation, test flights)."""
         raise NotImplementedError
 
+    def split(self) -> dict[str, list[str]] | None:
+        """Flight ids of each split, for data whose flights have ids (saved with the run)."""
+        return None
+
     def setup(self, stage: str | None = None) -> None:
         if self.train_flights:
             return
@@ -115,8 +120,9 @@ class FlightDataModule(L.LightningDataModule):
         if len(dims) != 1:
             raise ValueError(f"{self.name}: flights have different dimensions {sorted(dims)}")
         order = np.random.default_rng(self.seed).permutation(len(train_val))
-        self.val_flights = [train_val[i] for i in order[:n_val]]
-        self.train_flights = [train_val[i] for i in order[n_val:]]
+        self.val_index, self.train_index = order[:n_val], order[n_val:]
+        self.val_flights = [train_val[i] for i in self.val_index]
+        self.train_flights = [train_val[i] for i in self.train_index]
         self.test_flights = test
         self.stats = position_stats(self.train_flights)
         aug = Augmentation(
@@ -187,3 +193,70 @@ class SimDataModule(FlightDataModule):
         train = self.simulator.simulate(self.n_train, seed=self.seed * 2 + 1)
         test = self.simulator.simulate(self.n_test, seed=self.seed * 2 + 2)
         return train, test
+
+
+class RealDataModule(FlightDataModule):
+    """Recorded flights from a file (`datamodules.loaders`), split reproducibly by seed.
+
+    The test flights are `test_fraction` of the flights (by a seeded permutation of their ids),
+    or exactly those listed under "test" in `split_file` (a split.json that a run saved).
+    """
+
+    name = "real"
+
+    def __init__(
+        self,
+        path: str,
+        id_column: str = "trajectory",
+        time_column: str = "t",
+        position_columns: Sequence[str] = ("x", "y", "z"),
+        min_observations: int = 10,
+        allow_pickle: bool = False,
+        test_fraction: float = 0.2,
+        split_file: str | None = None,
+        **kwargs,
+    ) -> None:
+        super().__init__(**kwargs)
+        if not 0.0 < test_fraction < 1.0:
+            raise ValueError(f"test_fraction must be in (0, 1), got {test_fraction}")
+        self.path, self.split_file, self.test_fraction = path, split_file, test_fraction
+        self.read_args = dict(id_column=id_column, time_column=time_column,
+                              position_columns=tuple(position_columns),
+                              min_observations=min_observations, allow_pickle=allow_pickle)
+        self.ids: dict[str, list[str]] = {}
+
+    def load_flights(self) -> tuple[list[Flight], list[Flight]]:
+        flights, ids = load_flights(self.path, **self.read_args)
+        if self.split_file:
+            test_ids = _read_split(self.split_file, ids)
+        else:
+            n_test = max(1, int(round(self.test_fraction * len(ids))))
+            order = np.random.default_rng(self.seed + 7919).permutation(len(ids))
+            test_ids = {ids[i] for i in order[:n_test]}
+        train_val = [(i, f) for i, f in zip(ids, flights, strict=True) if i not in test_ids]
+        test = [(i, f) for i, f in zip(ids, flights, strict=True) if i in test_ids]
+        self.ids = {"train_val": [i for i, _ in train_val], "test": [i for i, _ in test]}
+        return [f for _, f in train_val], [f for _, f in test]
+
+    def split(self) -> dict[str, list[str]] | None:
+        train_val = self.ids["train_val"]
+        return {"train": [train_val[i] for i in self.train_index],
+                "val": [train_val[i] for i in self.val_index], "test": self.ids["test"],
+                "source": str(self.path), "seed": self.seed}
+
+
+def _read_split(split_file: str, ids: list[str]) -> set[str]:
+    import json
+    from pathlib import Path
+
+    path = Path(split_file)
+    if not path.is_file():
+        raise FileNotFoundError(f"split_file={split_file}: no such file")
+    try:
+        test = [str(i) for i in json.loads(path.read_text())["test"]]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{split_file}: not a split file with a 'test' list ({exc})") from None
+    unknown = sorted(set(test) - set(ids))
+    if unknown:
+        raise ValueError(f"{split_file}: test flights {unknown[:5]} are not in the data")
+    return set(test)

@@ -15,6 +15,9 @@ from tvae.train import CONFIG_DIR, train
 
 os.environ.pop("MLFLOW_TRACKING_URI", None)
 
+# debug=tiny with a small simulated data set: a whole training run in a few seconds
+TINY = ("debug=tiny", "data.n_train=40", "data.n_test=8")
+
 
 def compose_config(tmp_path: Path, overrides: list[str], config_name: str = "train") -> DictConfig:
     """Compose conf/<config_name>.yaml as `tvae-train` would, writing everything under tmp_path."""
@@ -40,7 +43,7 @@ def make_cfg(tmp_path):
 def tiny_run(tmp_path_factory) -> dict:
     """One tiny TVAE training with MLflow, shared by the tests that need a real checkpoint."""
     root = tmp_path_factory.mktemp("tiny_run")
-    cfg = compose_config(root, ["debug=tiny"])
+    cfg = compose_config(root, list(TINY))
     metrics = train(cfg)
     ckpt = root / "run" / "checkpoints" / "best.ckpt"
     return {"root": root, "cfg": cfg, "metrics": metrics, "ckpt": ckpt}

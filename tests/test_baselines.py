@@ -10,6 +10,7 @@ import torch
 
 import tvae
 from datamodules.simulator import BallSimulator
+from tests.conftest import TINY
 from tvae.nets.lstm import RecurrentForecaster
 from tvae.physics import BallPhysics
 from tvae.physics_fit import fit_ball_physics, posterior_states
@@ -130,7 +131,7 @@ def test_lstm_learns_and_its_recursive_error_grows_with_the_horizon(lstm_run):
 
 
 def test_physics_trains_through_the_same_path(make_cfg, tmp_path):
-    cfg = make_cfg("model=physics", "debug=tiny", "data.n_train=60")
+    cfg = make_cfg("model=physics", *TINY, "data.n_train=60")
     metrics = train(cfg)
     assert metrics["test/err_given30"] < 0.3
     p = tvae.load_predictor(tmp_path / "run/checkpoints/best.ckpt")
@@ -142,7 +143,7 @@ def test_physics_trains_through_the_same_path(make_cfg, tmp_path):
 
 
 def test_all_three_models_load_in_a_fresh_process(tiny_run, lstm_run, make_cfg, tmp_path):
-    train(make_cfg("model=physics", "debug=tiny", "logger=none", "test=false"))
+    train(make_cfg("model=physics", *TINY, "logger=none", "test=false"))
     ckpts = [tiny_run["ckpt"], lstm_run["root"] / "run/checkpoints/best.ckpt",
              tmp_path / "run/checkpoints/best.ckpt"]
     code = textwrap.dedent(f"""

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from omegaconf import open_dict
 
+from tests.conftest import TINY
 from tvae import evaluation as ev
 from tvae.eval import compare, evaluate, evaluate_predictor
 from tvae.predictor import Forecast, Predictor
@@ -128,7 +129,7 @@ def test_eval_end_to_end_logs_to_the_models_run(tiny_run, make_cfg, tmp_path):
 def test_compare_two_runs_makes_one_table_and_shared_figures(tiny_run, make_cfg, tmp_path):
     from tvae.train import train
 
-    physics_cfg = make_cfg("model=physics", "debug=tiny", "logger=none", "test=false")
+    physics_cfg = make_cfg("model=physics", *TINY, "logger=none", "test=false")
     train(physics_cfg)
     physics_ckpt = Path(physics_cfg.paths.output_dir) / "checkpoints/best.ckpt"
     cfg = make_cfg(f"+models.tvae={tiny_run['ckpt']}", f"+models.physics={physics_ckpt}",
@@ -153,3 +154,14 @@ def test_unknown_model_references_are_clear_errors(make_cfg, tmp_path):
                    config_name="compare")
     with pytest.raises(ValueError, match="no finished run tagged"):
         compare(cfg)
+
+
+def test_corrupting_the_given_observations():
+    p = LinePredictor({"n_steps": 50, "dim": 3, "dt": 0.01})
+    dropped = ev.forecast_flights(p, _line_flights(), 10, 4, missing_rate=0.3)
+    np.testing.assert_allclose(dropped.error, 0.0, atol=1e-5)  # a line survives missing points
+    noisy = ev.forecast_flights(p, _line_flights(), 10, 4, outlier_rate=0.5)
+    assert noisy.error.mean() > 0.1  # outliers do not
+    assert len(noisy.error) == len(dropped.error)  # the scored future is never corrupted
+    with pytest.raises(ValueError, match="missing_rate"):
+        ev.forecast_flights(p, _line_flights(), 10, 4, missing_rate=1.0)

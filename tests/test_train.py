@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import tvae
+from tests.conftest import TINY
 from tvae.predictor import predictor_from_module
 from tvae.train import train
 
@@ -56,7 +57,7 @@ def test_a_run_records_config_curves_checkpoint_and_figure(tiny_run):
 
 
 def test_a_crashed_run_is_failed_and_keeps_its_checkpoints(make_cfg, tmp_path):
-    cfg = make_cfg("debug=tiny", "trainer.max_epochs=4", "+callbacks.boom.epoch=1",
+    cfg = make_cfg(*TINY, "trainer.max_epochs=4", "+callbacks.boom.epoch=1",
                    "+callbacks.boom._target_=tests.helpers.FailAtEpoch")
     with pytest.raises(RuntimeError, match="deliberate failure"):
         train(cfg)
@@ -68,10 +69,10 @@ def test_a_crashed_run_is_failed_and_keeps_its_checkpoints(make_cfg, tmp_path):
 
 
 def test_resume_continues_the_same_run(make_cfg, tmp_path):
-    train(make_cfg("debug=tiny", "trainer.max_epochs=2"))
+    train(make_cfg(*TINY, "trainer.max_epochs=2"))
     last = tmp_path / "run" / "checkpoints" / "last.ckpt"
     assert torch.load(last, weights_only=True)["epoch"] == 1
-    train(make_cfg("debug=tiny", "trainer.max_epochs=3", f"ckpt_path={last}"))
+    train(make_cfg(*TINY, "trainer.max_epochs=3", f"ckpt_path={last}"))
     client, run = _only_run(tmp_path)  # still one run
     assert run.info.status == "FINISHED"
     assert len(client.get_metric_history(run.info.run_id, "val/loss")) == 3
@@ -80,12 +81,12 @@ def test_resume_continues_the_same_run(make_cfg, tmp_path):
 
 def test_resume_from_a_missing_checkpoint_is_a_clear_error(make_cfg, tmp_path):
     with pytest.raises(FileNotFoundError, match="ckpt_path"):
-        train(make_cfg("debug=tiny", f"ckpt_path={tmp_path}/nope.ckpt"))
+        train(make_cfg(*TINY, f"ckpt_path={tmp_path}/nope.ckpt"))
 
 
 def test_training_lowers_the_prediction_error(make_cfg, tmp_path):
     """A small problem the model must actually learn: error given 30 observations drops."""
-    cfg = make_cfg("debug=tiny", "logger=none", "test=false", "data.n_train=400", "data.n_test=40",
+    cfg = make_cfg(*TINY, "logger=none", "test=false", "data.n_train=400", "data.n_test=40",
                    "data.horizon=0.5", "data.simulator.duration=0.5", "data.windows_per_epoch=2048",
                    "data.batch_size=64", "model.latent_dim=16", "model.encoder_hidden=[128]",
                    "model.decoder_hidden=[128]", "model.decoder_out_hidden=[256]", "model.lr=3e-3",
@@ -110,7 +111,7 @@ def _mean_future_error(predictor: tvae.Predictor, dm) -> float:
 
 def test_cli_entry_point_runs_and_returns_the_metric(tmp_path):
     out = subprocess.run(
-        [sys.executable, "-m", "tvae.train", "debug=tiny", "logger=none", "test=false",
+        [sys.executable, "-m", "tvae.train", *TINY, "logger=none", "test=false",
          f"paths.root_dir={tmp_path}", "trainer.max_epochs=1"],
         capture_output=True, text=True, cwd=tmp_path,
     )
@@ -121,6 +122,6 @@ def test_cli_entry_point_runs_and_returns_the_metric(tmp_path):
 
 def test_bad_config_values_fail_early_with_the_name(make_cfg):
     with pytest.raises(Exception, match="encoder_hidden"):
-        train(make_cfg("debug=tiny", "model.encoder_hidden=[0]"))
+        train(make_cfg(*TINY, "model.encoder_hidden=[0]"))
     with pytest.raises(Exception, match="missing_rate"):
-        train(make_cfg("debug=tiny", "data.missing_rate=1.5"))
+        train(make_cfg(*TINY, "data.missing_rate=1.5"))

@@ -207,10 +207,33 @@ def compare(cfg: DictConfig) -> dict[str, dict]:
         log.info("evaluating %s (%s)", name, ckpt)
         results[name] = evaluate_predictor(load_predictor(ckpt), flights, cfg)
     files = _write_outputs(results, Path(cfg.output_dir))
+    if cfg.get("robustness"):
+        files.append(Path(cfg.output_dir) / "robustness.md")
+        files[-1].write_text(robustness_table(models, flights, cfg))
+        log.info("\n%s", files[-1].read_text())
     if cfg.log_to_mlflow:
         _log_to_mlflow(cfg, None, {}, files, "compare-" + "-".join(results))
     log.info("\n%s", markdown_table(results))
     return results
+
+
+def robustness_table(models: dict[str, str], flights, cfg: DictConfig) -> str:
+    """Mean future error given n_given observations when those are corrupted: one row per
+    (missing rate, outlier rate) of cfg.robustness, one column per model."""
+    names = list(models)
+    predictors = {n: load_predictor(resolve_model(models[n], cfg.tracking_uri)[0]) for n in names}
+    lines = ["| dropped given obs | outliers in given obs | " + " | ".join(names) + " |",
+             "|---|---|" + "---|" * len(names)]
+    for missing, outliers in cfg.robustness:
+        cells = []
+        for n in names:
+            s = ev.forecast_flights(predictors[n], flights, cfg.n_given, cfg.n_samples,
+                                    cfg.seed, missing_rate=missing, outlier_rate=outliers)
+            cells.append(f"{s.error.mean():.3f}")
+        lines.append(f"| {missing:.0%} | {outliers:.0%} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + (f"\n\nmean error (m) over the observed future given the first "
+                               f"{cfg.n_given} observations, of which the stated fractions "
+                               "were dropped or replaced by uniform outliers.\n")
 
 
 def _tagged_runs(tracking_uri: str, tag: str) -> dict[str, str]:
@@ -223,7 +246,8 @@ def _tagged_runs(tracking_uri: str, tag: str) -> dict[str, str]:
                               "'FINISHED'", order_by=["attributes.start_time DESC"])
     found: dict[str, str] = {}
     for run in runs:
-        found.setdefault(run.data.tags.get("model", run.info.run_id), run.info.run_id)
+        name = run.data.tags.get("variant") or run.data.tags.get("model", run.info.run_id)
+        found.setdefault(name, run.info.run_id)
     if not found:
         raise ValueError(f"no finished run tagged experiment={tag!r} in {tracking_uri}")
     return found

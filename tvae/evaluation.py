@@ -68,9 +68,16 @@ def forecast_flights(
     n_samples: int,
     seed: int = 0,
     batch_size: int = 64,
+    missing_rate: float = 0.0,
+    outlier_rate: float = 0.0,
 ) -> FutureScores:
     """Predict every flight's observed future within the horizon from its first `n_given`
-    observations (flights too short for that are skipped) and score it."""
+    observations (flights too short for that are skipped) and score it.
+
+    For robustness checks the given observations can be corrupted (the scored future never
+    is): each dropped (made missing) with probability `missing_rate`, or replaced by a point
+    uniform in the flights' bounding box with probability `outlier_rate`.
+    """
     queries = []
     for times, pos in flights:
         keep = np.isfinite(pos).all(axis=1)
@@ -81,6 +88,8 @@ def forecast_flights(
             queries.append((times, pos))
     if not queries:
         raise ValueError(f"no flight has more than n = {n_given} observations inside the horizon")
+    if missing_rate or outlier_rate:
+        queries = _corrupt(queries, n_given, missing_rate, outlier_rate, seed)
     scores = []
     for start in range(0, len(queries), batch_size):
         chunk = queries[start:start + batch_size]
@@ -91,6 +100,25 @@ def forecast_flights(
         scores += [score_forecast(f, p[n_given:]) for f, (_, p) in zip(forecasts, chunk,
                                                                        strict=True)]
     return concat(scores)
+
+
+def _corrupt(queries, n_given, missing_rate, outlier_rate, seed):
+    """Copies of the flights with their first n_given observations dropped / replaced."""
+    if not (0 <= missing_rate < 1 and 0 <= outlier_rate < 1):
+        raise ValueError(f"missing_rate and outlier_rate must be in [0, 1), got {missing_rate}, "
+                         f"{outlier_rate}")
+    rng = np.random.default_rng(seed + 1)
+    every = np.concatenate([p for _, p in queries])
+    low, high = every.min(0), every.max(0)
+    out = []
+    for times, pos in queries:
+        pos = pos.copy()
+        u = rng.random(n_given)
+        outlier = u < outlier_rate
+        pos[:n_given][outlier] = rng.uniform(low, high, size=(int(outlier.sum()), pos.shape[1]))
+        pos[:n_given][(u >= outlier_rate) & (u < outlier_rate + missing_rate)] = np.nan
+        out.append((times, pos))
+    return out
 
 
 def by_step(scores: FutureScores, max_step: int) -> dict[str, np.ndarray]:

@@ -74,6 +74,15 @@ class RunRecord:
             if Path(path).is_file():
                 client.log_artifact(self.run_id, path, "checkpoints")
 
+    def log_split(self, split: dict, path: Path) -> None:
+        """The data split as split.json, next to the checkpoints and in the run."""
+        import json
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(split, indent=1))
+        if self.logger is not None:
+            self.logger.experiment.log_artifact(self.run_id, str(path))
+
     def log_figure(self, figure: Any, name: str) -> None:
         if self.logger is not None:
             self.logger.experiment.log_figure(self.run_id, figure, name)

@@ -66,6 +66,9 @@ def run_training(cfg: DictConfig) -> TrainingResult:
     record = RunRecord(logger)
     record.log_config(cfg, resumed=ckpt_path is not None)
     record.set_tags({"model": model.model_name, "data": datamodule.name, **(cfg.get("tags") or {})})
+    split = datamodule.split()
+    if split is not None:  # which flights were held out, for evaluation on the same ones
+        record.log_split(split, Path(cfg.paths.output_dir) / "split.json")
 
     failed = True
     try:

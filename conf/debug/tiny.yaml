@@ -1,8 +1,7 @@
 # @package _global_
-# small data, two epochs: a whole run in seconds for any model (tests, smoke checks)
+# few windows, two epochs: a whole run in seconds for any model and data (smoke checks);
+# add e.g. data.n_train=40 data.n_test=8 for a smaller simulated set
 data:
-  n_train: 40
-  n_test: 8
   batch_size: 16
   windows_per_epoch: 64
 trainer:

@@ -1,0 +1,23 @@
+# Recorded flights from a file: long-format CSV/Parquet (one row per observation) or the
+# paper's legacy npz (needs allow_pickle: true). Default: the shipped MPI ball-gun recordings.
+#   tvae-train data=real data.path=/my/flights.csv data.position_columns=[px,py,pz]
+_target_: datamodules.RealDataModule
+_convert_: all
+path: ${paths.root_dir}/datamodules/data/mpi_ballgun/trajectories.csv
+id_column: trajectory
+time_column: t
+position_columns: [x, y, z]
+min_observations: 10     # flights with fewer usable observations are dropped (counted)
+allow_pickle: false      # legacy .npz files load only with this set (runs pickle)
+test_fraction: 0.2       # held out by a seeded permutation of the flight ids ...
+split_file: null         # ... or exactly the "test" ids of a split.json a run saved
+horizon: 1.2
+rate_hz: 100.0           # the MPI recordings are ~100 Hz
+batch_size: 64
+windows_per_epoch: 2048
+val_fraction: 0.1
+missing_rate: 0.0
+outlier_rate: 0.0
+rotation_deg: 0.0
+translation: []
+seed: 0

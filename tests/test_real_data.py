@@ -1,0 +1,156 @@
+"""Loading recorded flights: every bad-input case, legacy npz, splits, the shipped MPI data."""
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datamodules import Flight, RealDataModule
+from datamodules.loaders import load_flights, save_legacy_npz
+
+MPI = Path(__file__).resolve().parents[1] / "datamodules/data/mpi_ballgun/trajectories.csv"
+HEADER = "trajectory,t,x,y,z\n"
+
+
+def _csv(tmp_path, body, header=HEADER, name="f.csv"):
+    path = tmp_path / name
+    path.write_text(header + body)
+    return path
+
+
+def _rows(flight_id, n, t0=0.0, dt=0.01):
+    return "".join(f"{flight_id},{t0 + i * dt:.4f},{i},{2 * i},{3 * i}\n" for i in range(n))
+
+
+def test_a_clean_csv_round_trips(tmp_path):
+    flights, ids = load_flights(_csv(tmp_path, _rows("a", 12) + _rows("b", 15, t0=3.0)))
+    assert ids == ["a", "b"] and [len(f.times) for f in flights] == [12, 15]
+    np.testing.assert_allclose(flights[1].times, np.arange(15) * 0.01, atol=1e-9)  # from 0
+    np.testing.assert_allclose(flights[1].positions[:, 2], 3 * np.arange(15))
+
+
+@pytest.mark.parametrize(
+    "content, error, match",
+    [
+        ("", ValueError, "is empty"),
+        (HEADER, ValueError, "no rows"),
+        ("trajectory,t,x,y\n" + "a,0,1,2\n", ValueError, r"missing columns \['z'\]"),
+        (HEADER + "a,0,1,2,3\na,0.01,1,oops,3\n", ValueError, r"'y' has 1 non-numeric .*line"),
+        (HEADER + "a,zero,1,2,3\n", ValueError, r"'t' has 1 non-numeric"),
+        (HEADER + "a,0,1,2\n", ValueError, "line 2: 4 cells"),
+    ],
+)
+def test_bad_files_raise_errors_that_name_the_problem(tmp_path, content, error, match):
+    path = tmp_path / "bad.csv"
+    path.write_text(content)
+    with pytest.raises(error, match=match):
+        load_flights(path)
+
+
+def test_missing_file_and_unknown_format(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        load_flights(tmp_path / "nope.csv")
+    (tmp_path / "x.txt").write_text("1")
+    with pytest.raises(ValueError, match="unknown data format"):
+        load_flights(tmp_path / "x.txt")
+
+
+def test_repairs_are_counted_in_one_warning(tmp_path):
+    rows = _rows("a", 12).splitlines(keepends=True)
+    rows[3] = "a,0.03,nan,6,9\n"            # non-finite position → missing
+    rows[5] = "a,inf,5,10,15\n"             # non-finite time → dropped
+    rows[7], rows[8] = rows[8], rows[7]     # out of order → sorted
+    rows.append("a,0.11,11,22,33\n")        # repeated time stamp → kept (averaged on the grid)
+    body = "".join(rows) + _rows("short", 4)  # too short → dropped
+    with pytest.warns(UserWarning) as caught:
+        flights, ids = load_flights(_csv(tmp_path, body))
+    text = str(caught[0].message)
+    for part in ("1 rows with a non-finite position kept as missing",
+                 "1 rows with a non-finite time dropped", "1 flights sorted by time",
+                 "1 repeated time stamps", "1 flights with too few observations dropped"):
+        assert part in text, part
+    (f,) = flights
+    assert ids == ["a"] and np.all(np.diff(f.times) >= 0) and len(f.times) == 12
+    assert np.isnan(f.positions[3]).all()
+
+
+def test_a_file_with_no_usable_flight_is_an_error(tmp_path):
+    with pytest.raises(ValueError, match="no usable flight"), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        load_flights(_csv(tmp_path, _rows("a", 3)))
+
+
+def test_custom_columns_and_dimensions(tmp_path):
+    body = "".join(f"f1,{i * 0.01},{i},{-i}\n" for i in range(11))
+    flights, _ = load_flights(_csv(tmp_path, body, header="id,time,u,v\n"), id_column="id",
+                              time_column="time", position_columns=["u", "v"])
+    assert flights[0].positions.shape == (11, 2)
+
+
+def test_legacy_npz_needs_the_pickle_flag(tmp_path):
+    flights = [Flight(np.arange(n) * 0.01, np.random.default_rng(n).normal(size=(n, 3)))
+               for n in (12, 20)]
+    path = tmp_path / "legacy.npz"
+    save_legacy_npz(path, flights)
+    with pytest.raises(ValueError, match="allow_pickle=true"):
+        load_flights(path)
+    loaded, ids = load_flights(path, allow_pickle=True)
+    assert ids == ["0", "1"]
+    for a, b in zip(flights, loaded, strict=True):
+        np.testing.assert_array_equal(a.positions, b.positions)
+        np.testing.assert_allclose(a.times, b.times)
+
+
+def test_the_shipped_mpi_recordings_load_with_their_table_and_rates():
+    with pytest.warns(UserWarning, match="7 repeated time stamps"):
+        flights, ids = load_flights(MPI)
+    assert len(flights) == 158 and len(set(ids)) == 158
+    z_min = np.median([np.nanmin(f.positions[:, 2]) for f in flights])
+    assert 0.77 < z_min < 0.83  # the table is near 0.79 m, not 0
+
+
+def _dm(**kw):
+    return RealDataModule(path=str(MPI), rate_hz=100.0, **kw)
+
+
+def test_splits_are_reproducible_and_disjoint(tmp_path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        a, b, c = _dm(seed=0), _dm(seed=0), _dm(seed=1)
+        for dm in (a, b, c):
+            dm.setup()
+    sa, sb, sc = a.split(), b.split(), c.split()
+    assert sa == sb and sa["test"] != sc["test"]
+    assert len(sa["test"]) == 32 and len(sa["val"]) == 13 and len(sa["train"]) == 113
+    assert not set(sa["test"]) & set(sa["train"] + sa["val"])
+    # a saved split gives exactly those test flights back, whatever the seed
+    path = tmp_path / "split.json"
+    path.write_text(json.dumps(sa))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        d = _dm(seed=5, split_file=str(path))
+        d.setup()
+    assert d.split()["test"] == sa["test"]
+    path.write_text(json.dumps({"test": ["not-a-flight"]}))
+    with pytest.raises(ValueError, match="not in the data"), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _dm(split_file=str(path)).setup()
+
+
+def test_real_training_saves_the_split_with_the_run(make_cfg, tmp_path):
+    from tvae.train import train
+
+    cfg = make_cfg("data=real", f"data.path={MPI}", "debug=tiny", "test=false",
+                   "data.rotation_deg=45", "data.translation=[0.6,0.8,0.0]")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        train(cfg)
+    split = json.loads((tmp_path / "run" / "split.json").read_text())
+    assert len(split["test"]) == 32
+    import mlflow
+
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlruns/mlflow.db")
+    run = client.search_runs([client.get_experiment_by_name("train").experiment_id])[0]
+    assert "split.json" in {a.path for a in client.list_artifacts(run.info.run_id)}
