@@ -28,7 +28,6 @@ class BallSimulator:
     pos_std: Sequence[float] = (0.5, 1.0, 0.01)
     vel_mean: Sequence[float] = (-1.4, 4.5, 2.3)
     vel_std: Sequence[float] = (1.0, 1.0, 1.0)
-    substeps: int = 1
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0 or not self.duration > 0:
@@ -56,7 +55,7 @@ class BallSimulator:
         pos0 = rng.normal(self.pos_mean, self.pos_std, size=(n_flights, 3))
         vel0 = rng.normal(self.vel_mean, self.vel_std, size=(n_flights, 3))
         dt = 1.0 / self.rate_hz
-        clean = self.physics.integrate(pos0, vel0, self.n_samples, dt, self.substeps)
+        clean = self.physics.integrate(pos0, vel0, self.n_samples, dt)
         noisy = clean + rng.normal(0.0, self.noise_std, size=clean.shape)
         times = np.arange(self.n_samples) * dt
         return [Flight(times, p) for p in noisy]

@@ -92,3 +92,16 @@ def test_simulator_rejects_bad_settings():
         BallSimulator(pos_std=(1.0, 1.0))
     with pytest.raises(ValueError, match="noise_std"):
         BallSimulator(noise_std=-0.1)
+
+
+def test_strided_integration_matches_step_by_step():
+    phys = BallPhysics(drag=0.15, bounce=(0.85, 0.9, 0.8))
+    rng = np.random.default_rng(0)
+    pos = rng.normal([0, 0, 0.3], [0.5, 1, 0.01], (20, 3))
+    vel = rng.normal([-1.4, 4.5, 2.3], 1.0, (20, 3))
+    ref = phys.integrate(pos, vel, 216, 1 / 180)
+    assert (ref[:, :, 2].min(1) < 0.01).all()  # every flight reached the table
+    for stride, tol in ((4, 1e-5), (8, 1e-4)):
+        np.testing.assert_allclose(phys.integrate(pos, vel, 216, 1 / 180, stride), ref, atol=tol)
+    with pytest.raises(ValueError, match="stride"):
+        phys.integrate(pos, vel, 10, 0.01, stride=0)

@@ -14,6 +14,7 @@ model:
   degree: 2
   prior_var: 100.0
   noise_std: 0.01       # m
+  integration_stride: 8 # RK4 steps of 8 grid steps, Hermite in between (1 = step by step)
 trainer:
   max_epochs: 1
   limit_train_batches: 1

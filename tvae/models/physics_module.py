@@ -38,6 +38,7 @@ class PhysicsModule(ForecastModule):
         degree: int = 2,
         prior_var: float = 100.0,
         noise_std: float = 0.01,
+        integration_stride: int = 8,
     ) -> None:
         super().__init__()
         if dim != 3:
@@ -50,7 +51,7 @@ class PhysicsModule(ForecastModule):
                 "table_z": float(table_z), "max_bounces": int(max_bounces),
                 "fit_parameters": bool(fit_parameters), "n_fit": int(n_fit),
                 "degree": int(degree), "prior_var": float(prior_var),
-                "noise_std": float(noise_std),
+                "noise_std": float(noise_std), "integration_stride": int(integration_stride),
             }
         )
         self.forecaster = forecaster_from_hparams(dict(self.hparams))
@@ -107,4 +108,4 @@ def forecaster_from_hparams(hp: dict) -> PhysicsForecaster:
                           max_bounces=hp["max_bounces"])
     return PhysicsForecaster(physics, hp["n_steps"], hp["dt"], n_fit=hp["n_fit"],
                              degree=hp["degree"], prior_var=hp["prior_var"],
-                             noise_std=hp["noise_std"])
+                             noise_std=hp["noise_std"], stride=hp.get("integration_stride", 8))

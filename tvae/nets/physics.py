@@ -17,10 +17,13 @@ class PhysicsForecaster:
     """Fits a degree-`degree` polynomial per axis to the first `n_fit` given observations
     (Bayesian, prior variance `prior_var`, noise `noise_std`), draws initial states at the first
     of them from the posterior and integrates each with `physics` from there to the horizon.
-    Steps before that first fitted observation are extrapolated linearly from its state."""
+    Steps before that first fitted observation are extrapolated linearly from its state.
+    The integrator steps `stride` grid steps at a time (Hermite in between: ~3e-5 m from the
+    step-by-step solution at stride 8 and 180 Hz, for an eighth of the Python loop)."""
 
     def __init__(self, physics: BallPhysics, n_steps: int, dt: float, n_fit: int = 30,
-                 degree: int = 2, prior_var: float = 100.0, noise_std: float = 0.01) -> None:
+                 degree: int = 2, prior_var: float = 100.0, noise_std: float = 0.01,
+                 stride: int = 8) -> None:
         if degree < 1 or n_fit < degree + 1:
             raise ValueError(f"need degree >= 1 and n_fit >= degree + 1, got {degree}, {n_fit}")
         if not prior_var > 0 or not noise_std > 0:
@@ -28,6 +31,7 @@ class PhysicsForecaster:
         self.physics, self.n_steps, self.dt = physics, n_steps, dt
         self.n_fit, self.degree = n_fit, degree
         self.prior_var, self.noise_std = prior_var, noise_std
+        self.stride = stride  # integrator steps of stride·dt (see BallPhysics.integrate)
 
     @property
     def min_observations(self) -> int:
@@ -58,7 +62,7 @@ class PhysicsForecaster:
                 t_fit, vals[b, idx], t_fit[0], self.degree, self.prior_var, self.noise_std,
                 n_samples, rng)
         span = T - int(starts.min())
-        flown = self.physics.integrate(pos0, vel0, span, self.dt)  # (S, B, span, 3)
+        flown = self.physics.integrate(pos0, vel0, span, self.dt, self.stride)  # (S, B, span, 3)
         out = np.empty((n_samples, batch, T, 3))
         for b in range(batch):
             s = starts[b]
