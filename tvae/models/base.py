@@ -105,21 +105,31 @@ class ForecastModule(L.LightningModule):
         checkpoint["mlflow_run_id"] = getattr(self.logger, "run_id", None)
 
 
-def check_optimiser(
+def data_hparams(
+    n_steps: int, dim: int, dt: float, loc: Sequence[float], scale: Sequence[float]
+) -> dict[str, Any]:
+    """The DataModule's description of the data (`model_kwargs()`), as checkpoint primitives."""
+    return {"n_steps": int(n_steps), "dim": int(dim), "dt": float(dt),
+            "loc": [float(v) for v in loc], "scale": [float(v) for v in scale]}
+
+
+def optimiser_hparams(
     lr: float, weight_decay: float, lr_factor: float, lr_patience: int, lr_min: float
-) -> None:
-    """Check the optimiser settings shared by all trained models."""
+) -> dict[str, Any]:
+    """Checked Adam + reduce-on-plateau settings shared by the trained models."""
     if not lr > 0 or weight_decay < 0 or not 0 < lr_factor < 1 or lr_patience < 0 or lr_min < 0:
         raise ValueError(
             f"bad optimiser settings: lr={lr} (> 0), weight_decay={weight_decay} (>= 0), "
             f"lr_factor={lr_factor} (in (0, 1)), lr_patience={lr_patience} (>= 0), "
             f"lr_min={lr_min} (>= 0)"
         )
+    return {"lr": float(lr), "weight_decay": float(weight_decay), "lr_factor": float(lr_factor),
+            "lr_patience": int(lr_patience), "lr_min": float(lr_min)}
 
 
-def check_sizes(name: str, sizes: Sequence[int], allow_empty: bool = False) -> list[int]:
-    """Layer widths from a config: positive integers, returned as a plain list."""
+def check_sizes(name: str, sizes: Sequence[int]) -> list[int]:
+    """Layer widths from a config: a non-empty list of positive integers, as a plain list."""
     sizes = list(sizes)
-    if (not sizes and not allow_empty) or not all(isinstance(s, int) and s > 0 for s in sizes):
+    if not sizes or not all(isinstance(s, int) and s > 0 for s in sizes):
         raise ValueError(f"{name} must be a list of positive integers, got {sizes}")
     return sizes

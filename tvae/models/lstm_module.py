@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import torch
 
-from tvae.models.base import ForecastModule, check_optimiser
+from tvae.models.base import ForecastModule, data_hparams, optimiser_hparams
 from tvae.nets.lstm import RecurrentForecaster
 
 
@@ -32,20 +32,14 @@ class LSTMModule(ForecastModule):
         lr_min: float = 1e-7,
     ) -> None:
         super().__init__()
-        check_optimiser(lr, weight_decay, lr_factor, lr_patience, lr_min)
         for name, value in (("hidden_size", hidden_size), ("num_layers", num_layers)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        self.save_hyperparameters(
-            {
-                "n_steps": int(n_steps), "dim": int(dim), "dt": float(dt),
-                "loc": [float(v) for v in loc], "scale": [float(v) for v in scale],
-                "hidden_size": hidden_size, "num_layers": num_layers,
-                "lr": float(lr), "weight_decay": float(weight_decay),
-                "lr_factor": float(lr_factor), "lr_patience": int(lr_patience),
-                "lr_min": float(lr_min),
-            }
-        )
+        self.save_hyperparameters({
+            **data_hparams(n_steps, dim, dt, loc, scale),
+            "hidden_size": hidden_size, "num_layers": num_layers,
+            **optimiser_hparams(lr, weight_decay, lr_factor, lr_patience, lr_min),
+        })
         self.net = RecurrentForecaster.from_hparams(dict(self.hparams))
 
     def loss_terms(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import torch
 
-from tvae.models.base import ForecastModule, check_optimiser, check_sizes
+from tvae.models.base import ForecastModule, check_sizes, data_hparams, optimiser_hparams
 from tvae.nets.tvae import TrajectoryVAE
 
 
@@ -37,23 +37,17 @@ class TVAEModule(ForecastModule):
         lr_min: float = 1e-7,
     ) -> None:
         super().__init__()
-        check_optimiser(lr, weight_decay, lr_factor, lr_patience, lr_min)
         if not isinstance(latent_dim, int) or latent_dim < 1:
             raise ValueError(f"latent_dim must be a positive integer, got {latent_dim}")
-        self.save_hyperparameters(
-            {
-                "n_steps": int(n_steps), "dim": int(dim), "dt": float(dt),
-                "loc": [float(v) for v in loc], "scale": [float(v) for v in scale],
-                "latent_dim": latent_dim,
-                "encoder_hidden": check_sizes("encoder_hidden", encoder_hidden),
-                "decoder_hidden": check_sizes("decoder_hidden", decoder_hidden),
-                "decoder_out_hidden": check_sizes("decoder_out_hidden", decoder_out_hidden, True),
-                "conditional_independence": bool(conditional_independence),
-                "lr": float(lr), "weight_decay": float(weight_decay),
-                "lr_factor": float(lr_factor), "lr_patience": int(lr_patience),
-                "lr_min": float(lr_min),
-            }
-        )
+        self.save_hyperparameters({
+            **data_hparams(n_steps, dim, dt, loc, scale),
+            "latent_dim": latent_dim,
+            "encoder_hidden": check_sizes("encoder_hidden", encoder_hidden),
+            "decoder_hidden": check_sizes("decoder_hidden", decoder_hidden),
+            "decoder_out_hidden": check_sizes("decoder_out_hidden", decoder_out_hidden),
+            "conditional_independence": bool(conditional_independence),
+            **optimiser_hparams(lr, weight_decay, lr_factor, lr_patience, lr_min),
+        })
         self.net = TrajectoryVAE.from_hparams(dict(self.hparams))
 
     @property

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -39,3 +40,15 @@ class Standardizer(nn.Module):
 
     def inverse(self, x: torch.Tensor) -> torch.Tensor:
         return x * self.scale + self.loc
+
+
+def gaussian_nll(
+    y_hat: torch.Tensor, y: torch.Tensor, log_var: torch.Tensor, mask: torch.Tensor
+) -> torch.Tensor:
+    """-log N(y | ŷ, diag(exp(log_var))) summed over observed steps and dims.
+
+    y_hat, y: (..., T, D); log_var: (D,) or broadcastable; mask: (..., T) → (...).
+    """
+    sq = (y - y_hat) ** 2 * torch.exp(-log_var)
+    per_step = 0.5 * (sq + log_var + math.log(2 * math.pi)).sum(-1)  # (..., T)
+    return (per_step * mask.to(per_step.dtype)).sum(-1)

@@ -11,13 +11,12 @@ the recursion whose errors accumulate, which is what this baseline is here to sh
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
 from torch import nn
 
-from tvae.nets.common import Standardizer
+from tvae.nets.common import Standardizer, gaussian_nll
 
 
 class RecurrentForecaster(nn.Module):
@@ -54,9 +53,7 @@ class RecurrentForecaster(nn.Module):
         inputs = self._shifted_inputs(values, mask)
         h, _ = self.lstm(inputs)
         y_hat = self._predict(inputs, h)  # (B, T, D), standardised
-        sq = (self.scaler.forward(values) - y_hat) ** 2 * torch.exp(-self.log_noise)
-        per_step = 0.5 * (sq + self.log_noise + math.log(2 * math.pi)).sum(-1)
-        nll = (per_step * mask.to(per_step.dtype)).sum(-1).mean()
+        nll = gaussian_nll(y_hat, self.scaler.forward(values), self.log_noise, mask).mean()
         return {"loss": nll, "nll": nll}
 
     @torch.no_grad()

@@ -7,13 +7,12 @@ the training set's per-axis mean and std, which it keeps as buffers.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
 from torch import nn
 
-from tvae.nets.common import Standardizer, mlp
+from tvae.nets.common import Standardizer, gaussian_nll, mlp
 
 
 class TrajectoryVAE(nn.Module):
@@ -113,9 +112,7 @@ class TrajectoryVAE(nn.Module):
         self, y_hat: torch.Tensor, y: torch.Tensor, mask: torch.Tensor
     ) -> torch.Tensor:
         """-log N(y | ŷ, Σ_y) summed over observed steps and dims: (..., T, D) → (...)."""
-        sq = (y - y_hat) ** 2 * torch.exp(-self.log_noise)
-        per_step = 0.5 * (sq + self.log_noise + math.log(2 * math.pi)).sum(-1)  # (..., T)
-        return (per_step * mask.to(per_step.dtype)).sum(-1)
+        return gaussian_nll(y_hat, y, self.log_noise, mask)
 
     @torch.no_grad()
     def sample(
