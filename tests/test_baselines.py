@@ -13,7 +13,7 @@ from datamodules.simulator import BallSimulator
 from tests.conftest import TINY
 from tvae.nets.lstm import RecurrentForecaster
 from tvae.physics import BallPhysics
-from tvae.physics_fit import fit_ball_physics, posterior_states
+from tvae.physics_fit import fit_ball_physics, posterior_coefficients
 from tvae.predictor import PhysicsPredictor, predictor_from_module
 from tvae.train import train
 
@@ -45,12 +45,15 @@ def test_polynomial_posterior_recovers_a_known_state():
     t = np.arange(30) / 180
     pos0, vel0, acc = np.array([0.1, 0.2, 0.3]), np.array([1.0, -2.0, 3.0]), np.array([0, 0, -9.8])
     y = pos0 + vel0 * t[:, None] + 0.5 * acc * t[:, None] ** 2
-    p, v = posterior_states(t, y, 0.0, 2, 100.0, 1e-4, 500, np.random.default_rng(0))
-    np.testing.assert_allclose(p.mean(0), pos0, atol=1e-4)
-    np.testing.assert_allclose(v.mean(0), vel0, atol=3e-3)
-    # with realistic noise the posterior is wider but centred
-    p, v = posterior_states(t, y, 0.0, 2, 100.0, 0.01, 4000, np.random.default_rng(1))
-    assert 0.002 < p.std(0).mean() < 0.02 and 0.05 < v.std(0).mean() < 0.5
+    c = posterior_coefficients(t, y, 0.0, 2, 100.0, 1e-4, 500, np.random.default_rng(0))
+    np.testing.assert_allclose(c[:, 0].mean(0), pos0, atol=1e-4)
+    np.testing.assert_allclose(c[:, 1].mean(0), vel0, atol=3e-3)
+    np.testing.assert_allclose(c[:, 2].mean(0), acc / 2, atol=0.1)
+    # with realistic noise the posterior is wider but centred; tightest in the window's middle
+    end = posterior_coefficients(t, y, 0.0, 2, 100.0, 0.01, 4000, np.random.default_rng(1))
+    assert 0.002 < end[:, 0].std(0).mean() < 0.02 and 0.05 < end[:, 1].std(0).mean() < 0.5
+    mid = posterior_coefficients(t, y, t[15], 2, 100.0, 0.01, 4000, np.random.default_rng(1))
+    assert mid[:, 1].std(0).mean() < 0.5 * end[:, 1].std(0).mean()
 
 
 def test_physics_predictor_matches_noise_free_flights():

@@ -42,7 +42,8 @@ class BallPhysics:
         object.__setattr__(self, "bounce", tuple(float(b) for b in self.bounce))
 
     def integrate(
-        self, pos0: np.ndarray, vel0: np.ndarray, n_steps: int, dt: float, stride: int = 1
+        self, pos0: np.ndarray, vel0: np.ndarray, n_steps: int, dt: float, stride: int = 1,
+        bounced: np.ndarray | None = None,
     ) -> np.ndarray:
         """Positions at times 0, dt, …, (n_steps-1)·dt from initial states.
 
@@ -52,7 +53,8 @@ class BallPhysics:
         bounces (vz reversed, then the velocity scaled per axis) and flies the rest of the step.
         With stride > 1 the positions between steps are cubic Hermite interpolants of the
         step ends' positions and velocities (piecewise around a bounce): far fewer Python-level
-        steps for ~1e-6 m of difference at stride 8 and 180 Hz.
+        steps for ~1e-6 m of difference at stride 8 and 180 Hz. `bounced` (batch shape):
+        bounces that already happened before the initial states (default none).
         """
         pos = np.array(pos0, dtype=np.float64)
         vel = np.array(vel0, dtype=np.float64)
@@ -67,6 +69,8 @@ class BallPhysics:
         node_pos = np.empty((pos.shape[0], n_nodes, 3))
         node_vel = np.empty_like(node_pos)
         bounces = np.zeros(pos.shape[0], dtype=np.int64)
+        if bounced is not None:
+            bounces += np.broadcast_to(bounced, batch).reshape(-1)
         bounce = np.asarray(self.bounce)
         g = np.array([0.0, 0.0, -self.gravity])
         contacts = []  # (node, rows, contact fraction, contact position, v before, v after)

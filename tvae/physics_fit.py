@@ -1,7 +1,8 @@
 """Estimating the ball model from data: initial states per flight and the physics parameters.
 
-- `posterior_states`: Bayesian polynomial regression per axis on a flight's first observations
-  (Chen et al. 2015, as in the paper's physics baseline) → samples of (position, velocity).
+- `posterior_coefficients`: Bayesian polynomial regression per axis on a flight's observations
+  (Chen et al. 2015, as in the paper's physics baseline) → samples of the local polynomial,
+  hence of (position, velocity).
 - `fit_ball_physics`: drag coefficient, per-axis bounce factors and table height from a set of
   recorded flights, by least squares on local polynomial fits (no optimiser, numpy only).
 """
@@ -15,7 +16,7 @@ import numpy as np
 from tvae.physics import GRAVITY, BallPhysics
 
 
-def posterior_states(
+def posterior_coefficients(
     t: np.ndarray,
     y: np.ndarray,
     t_eval: float,
@@ -24,11 +25,12 @@ def posterior_states(
     noise_std: float,
     n_samples: int,
     rng: np.random.Generator,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Samples of position and velocity at `t_eval` from a degree-k polynomial fit per axis.
+) -> np.ndarray:
+    """Samples of polynomial coefficients in powers of (t - t_eval), per axis.
 
     t (N,), y (N, D): observations. Prior: coefficients ~ N(0, prior_var·I); likelihood:
-    y ~ N(poly(t), noise_std²). Returns (S, D) positions and (S, D) velocities.
+    y ~ N(poly(t), noise_std²). Returns (S, k+1, D): position at t_eval is [:, 0], velocity
+    [:, 1].
     """
     tau = t - t_eval
     phi = tau[:, None] ** np.arange(degree + 1)  # (N, k+1)
@@ -36,11 +38,8 @@ def posterior_states(
     cov = np.linalg.inv(precision)
     mean = cov @ phi.T @ y / noise_std**2  # (k+1, D): same posterior cov for every axis
     chol = np.linalg.cholesky(0.5 * (cov + cov.T))
-    coef = mean[None] + np.einsum("ij,sjd->sid", chol, rng.standard_normal(
-        (n_samples, degree + 1, y.shape[1])))  # (S, k+1, D)
-    # at tau = 0: position = c0, velocity = c1
-    vel = coef[:, 1] if degree >= 1 else np.zeros_like(coef[:, 0])
-    return coef[:, 0], vel
+    eps = rng.standard_normal((n_samples, degree + 1, y.shape[1]))
+    return mean[None] + np.einsum("ij,sjd->sid", chol, eps)
 
 
 def _local_quadratics(t: np.ndarray, y: np.ndarray, width: int) -> tuple[np.ndarray, ...]:

@@ -10,16 +10,20 @@ import numpy as np
 import torch
 
 from tvae.physics import BallPhysics
-from tvae.physics_fit import posterior_states
+from tvae.physics_fit import posterior_coefficients
 
 
 class PhysicsForecaster:
-    """Fits a degree-`degree` polynomial per axis to the first `n_fit` given observations
-    (Bayesian, prior variance `prior_var`, noise `noise_std`), draws initial states at the first
-    of them from the posterior and integrates each with `physics` from there to the horizon.
-    Steps before that first fitted observation are extrapolated linearly from its state.
-    The integrator steps `stride` grid steps at a time (Hermite in between: ~3e-5 m from the
-    step-by-step solution at stride 8 and 180 Hz, for an eighth of the Python loop)."""
+    """Fits a degree-`degree` polynomial per axis (Bayesian: prior variance `prior_var`, noise
+    `noise_std`) to the last `n_fit` given observations since the last bounce among them,
+    draws states at the middle of that window from the posterior and integrates each with
+    `physics` from there to the horizon; steps before the middle are the sampled polynomials.
+
+    Two choices differ from the paper's baseline (first n observations, state at t = 0): the
+    state at the window's middle has a several times smaller velocity variance than at its
+    end, and fitting the most recent observations lets more observations help. The integrator
+    steps `stride` grid steps at a time (Hermite in between: ~3e-5 m from the step-by-step
+    solution at stride 8 and 180 Hz, for an eighth of the Python loop)."""
 
     def __init__(self, physics: BallPhysics, n_steps: int, dt: float, n_fit: int = 30,
                  degree: int = 2, prior_var: float = 100.0, noise_std: float = 0.01,
@@ -37,6 +41,26 @@ class PhysicsForecaster:
     def min_observations(self) -> int:
         return self.degree + 1
 
+    def fit_window(self, idx: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, int]:
+        """Grid steps to fit (the last n_fit given ones after a bounce seen among them) and
+        the number of bounces before them (0 or 1).
+
+        A bounce is seen when the ball comes within 5 cm of the table and leaves that band
+        upwards; its lowest point there is the contact. The points next to the contact are
+        left out; with too few points after it, the points before it are used.
+        """
+        near = z < self.physics.table_z + 0.05
+        if near.any():
+            first = int(np.argmax(near))
+            left = np.flatnonzero(~near[first:])
+            if len(left) and z[first + left[0]] > self.physics.table_z:
+                k = first + int(np.argmin(z[first: first + left[0]]))
+                after = idx[k + 2:]
+                if len(after) >= max(self.min_observations, 5):
+                    return after[-self.n_fit:], 1
+                idx = idx[: max(k - 1, self.min_observations)]
+        return idx[-self.n_fit:], 0
+
     def sample(self, values: torch.Tensor, mask: torch.Tensor, n_samples: int,
                generator: torch.Generator | None = None) -> torch.Tensor:
         """(B, T, 3) + (B, T) → (S, B, T, 3) in data units."""
@@ -47,27 +71,30 @@ class PhysicsForecaster:
         batch, T = msk.shape
         grid_t = np.arange(T) * self.dt
         starts = np.empty(batch, dtype=np.int64)
-        pos0 = np.empty((n_samples, batch, 3))
-        vel0 = np.empty((n_samples, batch, 3))
+        bounced = np.zeros(batch, dtype=np.int64)
+        coefs = []
         for b in range(batch):
-            idx = np.flatnonzero(msk[b])[: self.n_fit]
+            idx = np.flatnonzero(msk[b])
             if len(idx) < self.min_observations:
                 raise ValueError(
                     f"the physics model needs at least {self.min_observations} observations "
                     f"(polynomial degree {self.degree} + 1), got {len(idx)}"
                 )
-            starts[b] = idx[0]
-            t_fit = grid_t[idx]
-            pos0[:, b], vel0[:, b] = posterior_states(
-                t_fit, vals[b, idx], t_fit[0], self.degree, self.prior_var, self.noise_std,
-                n_samples, rng)
+            idx, bounced[b] = self.fit_window(idx, vals[b, idx, 2])
+            starts[b] = idx[len(idx) // 2]
+            coefs.append(posterior_coefficients(
+                grid_t[idx], vals[b, idx], grid_t[starts[b]], self.degree, self.prior_var,
+                self.noise_std, n_samples, rng))  # (S, k+1, 3)
+        coef = np.stack(coefs, axis=1)  # (S, B, k+1, 3)
         span = T - int(starts.min())
-        flown = self.physics.integrate(pos0, vel0, span, self.dt, self.stride)  # (S, B, span, 3)
+        flown = self.physics.integrate(coef[:, :, 0], coef[:, :, 1], span, self.dt,
+                                       self.stride, bounced)  # (S, B, span, 3)
         out = np.empty((n_samples, batch, T, 3))
+        powers = np.arange(self.degree + 1)
         for b in range(batch):
             s = starts[b]
             out[:, b, s:] = flown[:, b, : T - s]
-            if s > 0:  # before the first fitted observation: extrapolate the state backwards
-                tau = grid_t[:s] - grid_t[s]
-                out[:, b, :s] = pos0[:, b, None] + vel0[:, b, None] * tau[None, :, None]
+            if s > 0:  # before the state: the sampled polynomial itself
+                tau = (grid_t[:s] - grid_t[s])[:, None] ** powers  # (s, k+1)
+                out[:, b, :s] = np.einsum("tk,skd->std", tau, coef[:, b])
         return torch.from_numpy(out).to(device=values.device, dtype=torch.float32)
