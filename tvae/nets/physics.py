@@ -45,13 +45,14 @@ class PhysicsForecaster:
         """Grid steps to fit (the last n_fit given ones after a bounce seen among them) and
         the number of bounces before them (0 or 1).
 
-        A bounce is seen when the ball comes within 5 cm of the table and leaves that band
+        A bounce is seen when the ball comes down within 5 cm of the table and leaves that band
         upwards; its lowest point there is the contact. The points next to the contact are
         left out; with too few points after it, the points before it are used.
         """
         near = z < self.physics.table_z + 0.05
-        if near.any():
-            first = int(np.argmax(near))
+        entries = np.flatnonzero(near[1:] & ~near[:-1]) + 1  # came down into the band
+        if len(entries):
+            first = int(entries[0])
             left = np.flatnonzero(~near[first:])
             if len(left) and z[first + left[0]] > self.physics.table_z:
                 k = first + int(np.argmin(z[first: first + left[0]]))
