@@ -25,7 +25,7 @@ class LSTMModule(ForecastModule):
         scale: Sequence[float],
         hidden_size: int = 128,
         num_layers: int = 1,
-        lr: float = 1e-3,
+        lr: float = 3e-3,
         weight_decay: float = 0.0,
         lr_factor: float = 0.8,
         lr_patience: int = 5,

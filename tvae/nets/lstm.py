@@ -34,7 +34,9 @@ class RecurrentForecaster(nn.Module):
         self.scaler = Standardizer(dim, loc, scale)
         self.lstm = nn.LSTM(dim + 1, hidden_size, num_layers, batch_first=True)
         self.out = nn.Linear(hidden_size, dim)
-        self.log_noise = nn.Parameter(torch.zeros(dim))
+        # one-step noise starts at ~5 % of the data's std: a step moves a few per cent of it,
+        # and Adam would need thousands of steps to walk the log-variance down from 0
+        self.log_noise = nn.Parameter(torch.full((dim,), -6.0))
 
     @classmethod
     def from_hparams(cls, hp: dict) -> RecurrentForecaster:
