@@ -165,3 +165,14 @@ def test_corrupting_the_given_observations():
     assert len(noisy.error) == len(dropped.error)  # the scored future is never corrupted
     with pytest.raises(ValueError, match="missing_rate"):
         ev.forecast_flights(p, _line_flights(), 10, 4, missing_rate=1.0)
+
+
+def test_repeated_time_stamps_are_merged_for_the_predictor():
+    p = LinePredictor({"n_steps": 50, "dim": 3, "dt": 0.01})
+    times, pos = _line_flights(1)[0]
+    times = np.insert(times, 5, times[5])  # a recorder repeated a time stamp
+    pos = np.insert(pos, 5, pos[5], axis=0)
+    s = ev.forecast_flights(p, [(times, pos)], n_given=10, n_samples=4)
+    assert len(s.error) == 40
+    np.testing.assert_allclose(s.error, 0.0, atol=1e-5)
+    assert ev.usable_lengths([(times, pos)], 0.49) == [50]

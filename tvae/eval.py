@@ -62,11 +62,9 @@ def evaluate_predictor(predictor: Predictor, flights: list[tuple[np.ndarray, np.
     main = ev.forecast_flights(predictor, flights, n_given, cfg.n_samples, cfg.seed)
     horizon = ev.by_step(main, predictor.n_steps - n_given)
     vs_given = {"n": [], "error": []}
-    for n in given:
-        try:
-            s = ev.forecast_flights(predictor, flights, n, cfg.n_samples, cfg.seed)
-        except ValueError:  # no flight that long: the curve ends here
-            break
+    longest = max(ev.usable_lengths(flights, predictor.horizon))
+    for n in (n for n in given if n < longest):  # the curve ends with the longest flight
+        s = ev.forecast_flights(predictor, flights, n, cfg.n_samples, cfg.seed)
         vs_given["n"].append(n)
         vs_given["error"].append(float(s.error.mean()))
     times, pos = flights[0]

@@ -81,7 +81,7 @@ def forecast_flights(
     queries = []
     for times, pos in flights:
         keep = np.isfinite(pos).all(axis=1)
-        times, pos = times[keep], pos[keep]
+        times, pos = merge_repeats(times[keep], pos[keep])
         inside = times <= times[0] + predictor.horizon
         times, pos = times[inside], pos[inside]
         if len(times) > n_given:
@@ -100,6 +100,27 @@ def forecast_flights(
         scores += [score_forecast(f, p[n_given:]) for f, (_, p) in zip(forecasts, chunk,
                                                                        strict=True)]
     return concat(scores)
+
+
+def merge_repeats(times: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Average observations that share a time stamp (recorders repeat them; predictors take
+    strictly increasing times), as the grid would."""
+    unique, inverse, counts = np.unique(times, return_inverse=True, return_counts=True)
+    if len(unique) == len(times):
+        return times, pos
+    sums = np.zeros((len(unique), pos.shape[1]))
+    np.add.at(sums, inverse, pos)
+    return unique, sums / counts[:, None]
+
+
+def usable_lengths(flights: Sequence[tuple[np.ndarray, np.ndarray]], horizon: float) -> list[int]:
+    """Observations per flight that evaluation can use: finite, distinct times, in the horizon."""
+    out = []
+    for times, pos in flights:
+        keep = np.isfinite(pos).all(axis=1)
+        t, _ = merge_repeats(times[keep], pos[keep])
+        out.append(int((t <= t[0] + horizon).sum()) if len(t) else 0)
+    return out
 
 
 def _corrupt(queries, n_given, missing_rate, outlier_rate, seed):

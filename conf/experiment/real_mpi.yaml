@@ -10,7 +10,6 @@ tags:
   experiment: real_mpi
 trainer:
   max_time: null
-  max_epochs: 400
 data:
   rotation_deg: 45.0
   translation: [0.6, 0.8, 0.0]
