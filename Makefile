@@ -7,7 +7,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 TORCH   ?= torch==2.13.0
 
-.PHONY: setup train test test-slow lint bench ui clean paper-sim real-mpi
+.PHONY: setup train test lint bench ui clean paper-sim real-mpi
 
 setup: $(STAMP)
 
@@ -26,9 +26,6 @@ train: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
-
-test-slow: $(STAMP)
-	$(BIN)/python -m pytest -q -m slow
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
