@@ -58,10 +58,6 @@ class RunRecord:
         name = "config_resumed.yaml" if resumed else "config.yaml"
         self.logger.experiment.log_text(self.run_id, OmegaConf.to_yaml(container), name)
 
-    def log_metrics(self, metrics: dict[str, float]) -> None:
-        if self.logger is not None and metrics:
-            self.logger.log_metrics(metrics)
-
     def log_checkpoints(self, ckpt: ModelCheckpoint | None) -> None:
         """Best and last checkpoint files as artifacts; the best one's local path as a tag."""
         if self.logger is None or ckpt is None:
