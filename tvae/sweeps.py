@@ -19,7 +19,7 @@ from typing import Any
 import optuna
 from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
-from omegaconf import DictConfig
+from omegaconf import DictConfig, ListConfig
 
 log = logging.getLogger(__name__)
 SWEEPER = "hydra_plugins.hydra_optuna_sweeper.optuna_sweeper.OptunaSweeper"
@@ -98,8 +98,30 @@ def summary(study: optuna.Study) -> str:
     return "\n".join(lines)
 
 
-class SweepSummary(Callback):
-    """Hydra callback: log the study's summary when a multirun ends."""
+class SweepCallback(Callback):
+    """Hydra callback: create the study before the sweeper does, log its summary at the end.
+
+    Several workers starting at once on a fresh sqlite file race on creating Optuna's schema;
+    creating the study under a file lock first lets the sweeper's own create_study just load it.
+    """
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        sweeper = config.hydra.sweeper
+        if sweeper.get("_target_") != SWEEPER or not str(sweeper.storage).startswith("sqlite:///"):
+            return
+        import fcntl
+        from pathlib import Path
+
+        db = Path(str(sweeper.storage).removeprefix("sqlite:///"))
+        db.parent.mkdir(parents=True, exist_ok=True)
+        direction = sweeper.direction
+        directions = [getattr(d, "name", str(d)) for d in (
+            direction if isinstance(direction, list | ListConfig) else [direction])]
+        with open(db.with_name(db.name + ".lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            optuna.create_study(study_name=sweeper.study_name, storage=sweeper.storage,
+                                directions=directions, load_if_exists=True)
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         sweeper = config.hydra.sweeper

@@ -6,5 +6,5 @@ sweep:
 job:
   chdir: false
 callbacks:
-  sweep_summary:
-    _target_: tvae.sweeps.SweepSummary
+  optuna_sweep:
+    _target_: tvae.sweeps.SweepCallback
