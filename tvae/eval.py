@@ -17,7 +17,7 @@ from omegaconf import DictConfig
 
 from tvae import evaluation as ev
 from tvae.predictor import Predictor, load_predictor
-from tvae.train import CONFIG_DIR  # noqa: F401  (registers the tvae_root resolver)
+from tvae.train import CONFIG_DIR  # importing tvae.train also registers ${tvae_root:}
 
 log = logging.getLogger(__name__)
 
