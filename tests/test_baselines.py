@@ -23,7 +23,8 @@ PHYSICS = BallPhysics(drag=0.12, bounce=(0.85, 0.9, 0.8), table_z=0.3)
 def _physics_hparams(**kw):
     hp = {"n_steps": 216, "dim": 3, "dt": 1 / 180, "drag": PHYSICS.drag,
           "bounce": list(PHYSICS.bounce), "table_z": PHYSICS.table_z, "max_bounces": 1,
-          "n_fit": 30, "degree": 2, "prior_var": 100.0, "noise_std": 0.01}
+          "n_fit": 30, "degree": 2, "prior_var": 100.0, "noise_std": 0.01,
+          "integration_stride": 8}
     return {**hp, **kw}
 
 
@@ -151,14 +152,25 @@ def test_all_three_models_load_in_a_fresh_process(tiny_run, lstm_run, make_cfg, 
              tmp_path / "run/checkpoints/best.ckpt"]
     code = textwrap.dedent(f"""
         import numpy as np, tvae
-        from datamodules.simulator import BallSimulator
-        f = BallSimulator(duration=0.5).simulate(1, seed=0)[0]
+        from tvae.physics import BallPhysics
+        times = np.arange(90) / 180
+        pos = BallPhysics().integrate(np.array([0, 0, 0.3]), np.array([-1.4, 4.5, 2.3]), 90,
+                                      1 / 180)
         for path in {[str(c) for c in ckpts]!r}:
             p = tvae.load_predictor(path)
-            out = p.predict(f.times[:30], f.positions[:30], f.times[30:40], n_samples=5)
+            out = p.predict(times[:30], pos[:30], times[30:40], n_samples=5)
             assert out.mean.shape == (10, 3) and np.isfinite(out.cov).all()
             print(p.kind)
+        import sys
+        assert not [m for m in sys.modules if m.split(".")[0] in ("lightning", "hydra")]
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split() == ["tvae", "lstm", "physics"]
+
+
+def test_bfloat16_is_refused_for_the_baselines():
+    from tvae.predictor import _make_predictor
+
+    with pytest.raises(ValueError, match="only available for tvae models, not physics"):
+        _make_predictor("physics", _physics_hparams(), {}, "cpu", "bfloat16")

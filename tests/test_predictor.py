@@ -129,6 +129,16 @@ def test_files_that_are_not_our_checkpoints(tmp_path):
         tvae.load_predictor(weird)
 
 
+def test_bfloat16_is_for_tvae_only(tiny_run, predictor, flight):
+    fast = tvae.load_predictor(tiny_run["ckpt"], dtype="bfloat16")
+    times, obs = flight
+    a = predictor.predict(times[:30], obs[:30], times[30:60], seed=1)
+    b = fast.predict(times[:30], obs[:30], times[30:60], seed=1)
+    np.testing.assert_allclose(a.mean, b.mean, atol=0.05)  # rounding, not another model
+    with pytest.raises(ValueError, match="dtype must be one of"):
+        tvae.load_predictor(tiny_run["ckpt"], dtype="float16")
+
+
 def test_checkpoint_round_trip_in_a_fresh_process(tiny_run, predictor, flight):
     """Plain downstream code: no Hydra, no Lightning, weights_only loading."""
     times, obs = flight

@@ -16,6 +16,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from tvae import evaluation as ev
+from tvae.checkpoint import read_checkpoint
 from tvae.predictor import Predictor, load_predictor
 from tvae.train import CONFIG_DIR  # importing tvae.train also registers ${tvae_root:}
 
@@ -26,10 +27,7 @@ def resolve_model(ref: str, tracking_uri: str) -> tuple[str, str | None]:
     """A checkpoint path, or an MLflow run id → (checkpoint path, run id or None)."""
     path = Path(str(ref))
     if path.is_file():
-        import torch
-
-        run_id = torch.load(path, map_location="cpu", weights_only=True).get("mlflow_run_id")
-        return str(path), run_id
+        return str(path), read_checkpoint(path).get("mlflow_run_id")
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=tracking_uri)

@@ -236,8 +236,6 @@ class NetPredictor(Predictor):
         self.net.load_state_dict(_strip_prefix(state_dict, "net."))
         self.net.to(self.device).eval()
         if dtype != "float32":
-            if not hasattr(self.net, "set_compute_dtype"):
-                raise ValueError(f"dtype={dtype!r} is only available for tvae models")
             self.net.set_compute_dtype(_COMPUTE_DTYPES[dtype])
 
     def _sample(self, values, mask, n_samples, generator):
@@ -253,10 +251,10 @@ class PhysicsPredictor(Predictor):
     kind = "physics"
 
     def __init__(self, hparams: dict[str, Any], device: str | torch.device = "cpu") -> None:
-        from tvae.models.physics_module import forecaster_from_hparams
+        from tvae.nets.physics import PhysicsForecaster
 
         super().__init__(hparams, device)
-        self.forecaster = forecaster_from_hparams(hparams)
+        self.forecaster = PhysicsForecaster.from_hparams(hparams)
 
     def _sample(self, values, mask, n_samples, generator):
         return self.forecaster.sample(values, mask, n_samples, generator)
@@ -270,9 +268,11 @@ def _strip_prefix(state_dict: dict[str, torch.Tensor], prefix: str) -> dict[str,
 
 
 def _make_predictor(kind: str, hp: dict, state_dict: dict, device, dtype: str) -> Predictor:
+    if dtype not in _COMPUTE_DTYPES:
+        raise ValueError(f"dtype must be one of {sorted(_COMPUTE_DTYPES)}, got {dtype!r}")
+    if dtype != "float32" and kind != "tvae":
+        raise ValueError(f"dtype={dtype!r} is only available for tvae models, not {kind}")
     if kind == "physics":
-        if dtype != "float32":
-            raise ValueError(f"dtype={dtype!r} is only available for tvae models")
         return PhysicsPredictor(hp, device)
     return NetPredictor(kind, hp, state_dict, device, dtype)
 
@@ -295,8 +295,6 @@ def load_predictor(
     device: where the network runs (CPU unless asked). dtype: "float32", or "bfloat16" for the
     dense layers of neural models (faster on CPUs with AMX or on GPUs, ~0.4 % rounding).
     """
-    if dtype not in _COMPUTE_DTYPES:
-        raise ValueError(f"dtype must be one of {sorted(_COMPUTE_DTYPES)}, got {dtype!r}")
     ckpt = read_checkpoint(path)
     kind = ckpt["tvae_format"].get("kind")
     if kind not in KINDS:

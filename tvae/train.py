@@ -16,11 +16,11 @@ from typing import Any
 
 import hydra
 import lightning as L
-import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from tvae.checkpoint import read_checkpoint
 from tvae.tracking import RunRecord, prepare_store
 
 log = logging.getLogger(__name__)
@@ -105,7 +105,7 @@ def _make_logger(cfg: DictConfig, model: Any, datamodule: Any,
     prepare_store(logger_cfg.tracking_uri)
     run_id = logger_cfg.get("run_id")
     if run_id is None and ckpt_path is not None:
-        run_id = torch.load(ckpt_path, map_location="cpu", weights_only=True).get("mlflow_run_id")
+        run_id = read_checkpoint(ckpt_path).get("mlflow_run_id")
     return hydra.utils.instantiate(logger_cfg, run_name=run_name, run_id=run_id)
 
 

@@ -14,7 +14,6 @@ import torch
 
 from tvae.models.base import ForecastModule
 from tvae.nets.physics import PhysicsForecaster
-from tvae.physics import BallPhysics
 from tvae.physics_fit import fit_ball_physics
 
 
@@ -54,7 +53,7 @@ class PhysicsModule(ForecastModule):
                 "noise_std": float(noise_std), "integration_stride": int(integration_stride),
             }
         )
-        self.forecaster = forecaster_from_hparams(dict(self.hparams))
+        self.forecaster = PhysicsForecaster.from_hparams(dict(self.hparams))
         # a parameter for Lightning to place and "optimise"; it carries nothing
         self._device_anchor = torch.nn.Parameter(torch.zeros(()), requires_grad=False)
 
@@ -66,7 +65,7 @@ class PhysicsModule(ForecastModule):
                                   max_bounces=self.hparams.max_bounces)
         self.hparams.update(drag=fitted.drag, bounce=list(fitted.bounce),
                             table_z=fitted.table_z, fit_parameters=False)
-        self.forecaster = forecaster_from_hparams(dict(self.hparams))
+        self.forecaster = PhysicsForecaster.from_hparams(dict(self.hparams))
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         # a no-op step per epoch: Lightning only checkpoints when the global step advances
@@ -102,10 +101,3 @@ class PhysicsModule(ForecastModule):
                     generator: torch.Generator | None = None) -> torch.Tensor:
         return self.forecaster.sample(values, mask, n_samples, generator)
 
-
-def forecaster_from_hparams(hp: dict) -> PhysicsForecaster:
-    physics = BallPhysics(drag=hp["drag"], bounce=tuple(hp["bounce"]), table_z=hp["table_z"],
-                          max_bounces=hp["max_bounces"])
-    return PhysicsForecaster(physics, hp["n_steps"], hp["dt"], n_fit=hp["n_fit"],
-                             degree=hp["degree"], prior_var=hp["prior_var"],
-                             noise_std=hp["noise_std"], stride=hp.get("integration_stride", 8))

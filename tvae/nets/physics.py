@@ -37,6 +37,15 @@ class PhysicsForecaster:
         self.prior_var, self.noise_std = prior_var, noise_std
         self.stride = stride  # integrator steps of stride·dt (see BallPhysics.integrate)
 
+    @classmethod
+    def from_hparams(cls, hp: dict) -> PhysicsForecaster:
+        """The forecaster described by a checkpoint's hyperparameters (extra keys ignored)."""
+        physics = BallPhysics(drag=hp["drag"], bounce=tuple(hp["bounce"]),
+                              table_z=hp["table_z"], max_bounces=hp["max_bounces"])
+        return cls(physics, hp["n_steps"], hp["dt"], n_fit=hp["n_fit"], degree=hp["degree"],
+                   prior_var=hp["prior_var"], noise_std=hp["noise_std"],
+                   stride=hp["integration_stride"])
+
     @property
     def min_observations(self) -> int:
         return self.degree + 1
