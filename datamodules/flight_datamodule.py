@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 
 import lightning as L
 import numpy as np
@@ -246,9 +248,6 @@ class RealDataModule(FlightDataModule):
 
 
 def _read_split(split_file: str, ids: list[str]) -> set[str]:
-    import json
-    from pathlib import Path
-
     path = Path(split_file)
     if not path.is_file():
         raise FileNotFoundError(f"split_file={split_file}: no such file")

@@ -21,6 +21,8 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, ListConfig
 
+from tvae.locks import sqlite_creation_lock
+
 log = logging.getLogger(__name__)
 SWEEPER = "hydra_plugins.hydra_optuna_sweeper.optuna_sweeper.OptunaSweeper"
 
@@ -107,21 +109,14 @@ class SweepCallback(Callback):
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         sweeper = config.hydra.sweeper
-        if sweeper.get("_target_") != SWEEPER or not str(sweeper.storage).startswith("sqlite:///"):
+        if sweeper.get("_target_") != SWEEPER:
             return
-        import fcntl
-        from pathlib import Path
-
-        db = Path(str(sweeper.storage).removeprefix("sqlite:///"))
-        db.parent.mkdir(parents=True, exist_ok=True)
         direction = sweeper.direction
         directions = [getattr(d, "name", str(d)) for d in (
             direction if isinstance(direction, list | ListConfig) else [direction])]
-        with open(db.with_name(db.name + ".lock"), "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
+        with sqlite_creation_lock(str(sweeper.storage)):
             optuna.create_study(study_name=sweeper.study_name, storage=sweeper.storage,
                                 directions=directions, load_if_exists=True)
-            fcntl.flock(lock, fcntl.LOCK_UN)
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         sweeper = config.hydra.sweeper

@@ -9,22 +9,16 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 from omegaconf import DictConfig, OmegaConf
 
+from tvae.locks import sqlite_creation_lock
+
 
 def prepare_store(tracking_uri: str) -> None:
-    """Create (or migrate) a local sqlite MLflow store under a file lock, so that concurrent
-    processes starting on a fresh store (sweep workers) do not race on its schema."""
-    if not tracking_uri.startswith("sqlite:///"):
-        return
-    import fcntl
-
+    """Create (or migrate) an MLflow store before use, so that concurrent processes starting on
+    a fresh sqlite store (sweep workers) do not race on its schema."""
     import mlflow
 
-    db = Path(tracking_uri.removeprefix("sqlite:///"))
-    db.parent.mkdir(parents=True, exist_ok=True)
-    with open(db.with_name(db.name + ".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with sqlite_creation_lock(tracking_uri):
         mlflow.MlflowClient(tracking_uri).search_experiments(max_results=1)
-        fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def flatten(tree: Any, prefix: str = "") -> dict[str, str]:
