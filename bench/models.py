@@ -45,18 +45,24 @@ def time_calls(fn, calls: int, warmup: int = 20) -> np.ndarray:
     return time_interleaved({"fn": fn}, calls, warmup)["fn"]
 
 
-def time_interleaved(fns: dict, calls: int, warmup: int = 20) -> dict[str, np.ndarray]:
-    """Wall times (ms) of `calls` calls of each function, taken in turn (one call of each per
-    round), so that a machine that slows down or speeds up affects every row alike."""
+def time_interleaved(fns: dict, calls: int, warmup: int = 20, block: int = 50
+                     ) -> dict[str, np.ndarray]:
+    """Wall times (ms) of `calls` calls of each function, taken in turn in blocks of `block`
+    consecutive calls: within a block a path runs as in a loop that calls only it (its weights
+    stay in cache as far as they fit, as in a control loop); across blocks a machine that slows
+    down or speeds up affects every row alike. A block's first call finds the cache holding
+    another path's data and shows in the p99."""
     import time
 
     for _ in range(warmup):
         for fn in fns.values():
             fn()
-    out = {name: np.empty(calls) for name in fns}
-    for i in range(calls):
+    out: dict[str, list[float]] = {name: [] for name in fns}
+    while len(out[next(iter(fns))]) < calls:
         for name, fn in fns.items():
-            start = time.perf_counter()
-            fn()
-            out[name][i] = time.perf_counter() - start
-    return {name: ms * 1e3 for name, ms in out.items()}
+            times = out[name]
+            for _ in range(min(block, calls - len(times))):
+                start = time.perf_counter()
+                fn()
+                times.append(time.perf_counter() - start)
+    return {name: np.array(ms) * 1e3 for name, ms in out.items()}

@@ -36,7 +36,7 @@ def test_the_graph_equals_the_torch_sampling_path_for_the_same_latents(tiny_run,
     mask = torch.rand((3, net.n_steps), generator=gen) < 0.3
     eps = torch.randn((7, 3, net.latent_dim), generator=gen)  # other sizes than at export
     with torch.no_grad():
-        want = net.sample_steps(values * mask[..., None], mask, eps)
+        want = net.sampler().sample_steps(values * mask[..., None], mask, eps)
     got = onnx_f.sample_steps(values * mask[..., None], mask, eps)
     assert got.shape == (7, 3, net.n_steps, 3)
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)

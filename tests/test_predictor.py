@@ -174,10 +174,10 @@ def test_files_that_are_not_our_checkpoints(tmp_path):
 
 def test_bfloat16_rounds_the_decoder_but_stays_the_same_model(tiny_run, predictor, flight):
     """bfloat16 keeps 8 significant bits (relative rounding 2^-9 = 0.2 % per value); through
-    the decoder's two per-sample layers the outputs move by well under 1 % of the data's spread
-    per axis (`scale`), while a `set_compute_dtype` that did nothing would change nothing."""
+    the decoder's per-sample layers the outputs move by well under 1 % of the data's spread
+    per axis (`scale`), while a dtype that was ignored would change nothing."""
     fast = tvae.load_predictor(tiny_run["ckpt"], dtype="bfloat16")
-    assert fast.forecaster.head[1][-1].weight.dtype == torch.bfloat16
+    assert fast.sampler().w_out.dtype == torch.bfloat16
     times, obs = flight
     a = predictor.predict(times[:30], obs[:30], times[30:200], seed=1)
     b = fast.predict(times[:30], obs[:30], times[30:200], seed=1)

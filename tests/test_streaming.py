@@ -34,10 +34,9 @@ def test_session_equals_predict_on_the_same_observations(predictor, stream):
             b = predictor.predict(times[:n], obs[:n], pred, n_samples=12, seed=n)
             np.testing.assert_allclose(a.samples, b.samples, rtol=1e-5, atol=1e-5)
             q = predictor.checker.query(times[:n], obs[:n], pred)
-            dense = net.preactivations(torch.from_numpy(q.values).float()[None],
-                                       torch.from_numpy(q.mask)[None])
-            for kept, full in zip(s._pre, dense, strict=True):  # updated step by step
-                torch.testing.assert_close(kept, full, rtol=1e-5, atol=1e-5)
+            dense = net.sampler().preactivations(torch.from_numpy(q.values).float()[None],
+                                                 torch.from_numpy(q.mask)[None])
+            torch.testing.assert_close(s._pre, dense, rtol=1e-5, atol=1e-5)  # step by step
 
 
 def test_session_prior_and_bad_observations(predictor, stream):

@@ -10,10 +10,10 @@ from tvae.nets.tvae import TrajectoryVAE, TVAEConfig, gaussian_kl
 
 def _net(ci=False, **kw):
     torch.manual_seed(0)
+    sizes = {"encoder_hidden": (16,), "decoder_hidden": (16,), "decoder_out_hidden": (16,), **kw}
     return TrajectoryVAE(TVAEConfig(
-        n_steps=12, dim=3, dt=0.01, latent_dim=4, encoder_hidden=(16,), decoder_hidden=(16,),
-        decoder_out_hidden=(16,), conditional_independence=ci, loc=(1.0, 2.0, 3.0),
-        scale=(2.0, 1.0, 0.5), **kw))
+        n_steps=12, dim=3, dt=0.01, latent_dim=4, conditional_independence=ci,
+        loc=(1.0, 2.0, 3.0), scale=(2.0, 1.0, 0.5), **sizes))
 
 
 def _batch(b=5, t=12):
@@ -112,14 +112,33 @@ def test_ci_decoder_ignores_the_past_and_the_full_one_does_not(ci):
         assert (a - b).abs().max() > 1e-3
 
 
+@pytest.mark.parametrize("sizes", [
+    {}, {"ci": True}, {"encoder_hidden": (16, 8), "decoder_hidden": (8,)},
+    {"decoder_out_hidden": (16, 8)}, {"ci": True, "decoder_out_hidden": (16, 8, 8)},
+])
+def test_sampler_equals_the_networks_own_functions(sizes):
+    """The prediction path (fused first layers, cached layouts, observed span only) is the
+    same function as encode/decode, to float32 rounding, for every variant and depth."""
+    ci = sizes.pop("ci", False)
+    net = _net(ci, **sizes).eval()
+    b = _batch()
+    eps = torch.randn(7, 5, 4)
+    with torch.no_grad():
+        want = net.decode_draws(b["inputs"], b["input_mask"], eps)  # plain module calls
+        got = net.sampler().sample_steps(b["inputs"], b["input_mask"], eps)
+    assert got.shape == (7, 5, 12, 3)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.parametrize("steps", [[0, 1, 2, 3], [2, 3, 5, 6, 7], [0, 11], [4]])
 def test_decoding_some_steps_equals_those_rows_of_the_full_grid(steps):
     net = _net().eval()
-    z, past = torch.randn(3, 5, 4), torch.randn(5, 16)
-    steps = torch.tensor(steps)
+    b = _batch()
+    eps, steps = torch.randn(3, 5, 4), torch.tensor(steps)
+    sampler = net.sampler()
     with torch.no_grad():
-        full = net.decode(z, past)  # (S, B, T, D)
-        some = net.decode_steps(z, net.past_in(past), steps)
+        full = sampler.sample_steps(b["inputs"], b["input_mask"], eps)  # (S, B, T, D)
+        some = sampler.sample_steps(b["inputs"], b["input_mask"], eps, steps)
     torch.testing.assert_close(some, full[:, :, steps], rtol=1e-6, atol=1e-6)
 
 
@@ -127,25 +146,58 @@ def test_first_layers_over_the_observed_span_and_step_by_step_equal_the_dense_su
     net = _net().eval()
     b = _batch()
     values, mask = b["inputs"][2:3], b["input_mask"][2:3]  # steps 0..5 observed
+    sampler = net.sampler()
     with torch.no_grad():
-        dense = net.preactivations(values, mask)
-        span = net.preactivations(values, mask, span=(0, 6))
-        x = net.scaler.forward(values[0])
-        steps = [net.step_terms(t, x[t], 1.0) for t in range(6)]
-    by_step = [layer.bias + sum(terms[i] for terms in steps)
-               for i, layer in enumerate(net.input_layers)]
-    assert len(dense) == 2  # encoder and past branch
-    for d, s, k in zip(dense, span, by_step, strict=True):
-        torch.testing.assert_close(s, d, rtol=1e-5, atol=1e-6)
-        torch.testing.assert_close(k[None], d, rtol=1e-5, atol=1e-6)
+        dense = torch.cat([net.encoder[0](net._flat_input(values, mask)),
+                           net.past_net[0](net._flat_input(values, mask))], dim=-1)
+        found = sampler.preactivations(values, mask)
+        span = sampler.preactivations(values, mask, span=(0, 6))
+        by_step = sampler.b_in + sum(sampler.step_term(t, values[0, t]) for t in range(6))
+    assert dense.shape == (1, 32)  # encoder and past branch side by side
+    for got in (found, span, by_step[None]):
+        torch.testing.assert_close(got, dense, rtol=1e-5, atol=1e-6)
+
+
+def test_sampler_follows_weight_updates():
+    """Training changes weights in place; the next prediction must use the new ones."""
+    net = _net().eval()
+    b = _batch()
+    eps = torch.randn(2, 5, 4)
+    before = net.sampler().sample_steps(b["inputs"], b["input_mask"], eps)
+    with torch.no_grad():
+        net.head[1][-1].bias.add_(1.0)  # +1 standardised unit on every output
+    after = net.sampler().sample_steps(b["inputs"], b["input_mask"], eps)
+    torch.testing.assert_close(after - before, torch.tensor([2.0, 1.0, 0.5]).expand_as(after),
+                               rtol=1e-5, atol=1e-5)
 
 
 def test_latent_log_variance_is_capped_when_sampling():
-    from tvae.nets.tvae import LOGVAR_MAX
+    from tvae.nets.tvae_sampler import LOGVAR_MAX
 
     net = _net().eval()
     with torch.no_grad():
         net.enc_logvar.bias.fill_(1e4)  # an absurd input would drive it there
-        pre = net.preactivations(_batch()["inputs"][:1], torch.ones(1, 12, dtype=torch.bool))
-        _, logvar, _ = net.summarise(pre)
+        sampler = net.sampler()
+        b = _batch()
+        _, logvar, _ = sampler.summarise(sampler.preactivations(b["inputs"][:1],
+                                                                torch.ones(1, 12, dtype=bool)))
     assert (logvar == LOGVAR_MAX).all()
+
+
+def test_latent_temperature_scales_the_latent_spread_only():
+    """τ multiplies σ_z: the same draws give z = μ + τσε, in the sampler as in the module."""
+    import dataclasses
+
+    net = _net().eval()
+    hot = TrajectoryVAE(dataclasses.replace(net.config, latent_temperature=0.5))
+    hot.load_state_dict(net.state_dict())
+    b = _batch()
+    eps = torch.randn(6, 5, 4)
+    with torch.no_grad():
+        want = net.decode_draws(b["inputs"], b["input_mask"], 0.5 * eps)
+        got = hot.sampler().sample_steps(b["inputs"], b["input_mask"], eps)
+        ref = hot.decode_draws(b["inputs"], b["input_mask"], eps)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ref, want, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="latent_temperature must be a positive"):
+        dataclasses.replace(net.config, latent_temperature=0.0).validate()

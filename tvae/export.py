@@ -41,7 +41,7 @@ class _SamplingPath(nn.Module):
         self.net = net
 
     def forward(self, values: torch.Tensor, mask: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
-        return self.net.sample_steps(values, mask, eps)
+        return self.net.decode_draws(values, mask, eps)
 
 
 def export_onnx(ckpt: str | Path, out: str | Path, opset: int = 17) -> Path:
@@ -102,7 +102,11 @@ class OnnxForecaster:
                              f"{meta.get('tvae_format')!r}, expected {FORMAT})")
         self.config = TVAEConfig.from_dict(json.loads(meta["config"]))
         self.latent_dim = self.config.latent_dim
-        self.noise_var = torch.tensor(json.loads(meta["noise_var"]))
+        self.noise_var = np.array(json.loads(meta["noise_var"]), dtype=np.float64)  # (D,)
+
+    def sampler(self, dtype: torch.dtype = torch.float32) -> OnnxForecaster:
+        """The sampling path (the graph itself; it runs in float32)."""
+        return self
 
     def sample_steps(self, values: torch.Tensor, mask: torch.Tensor, eps: torch.Tensor,
                      steps: torch.Tensor | None = None,

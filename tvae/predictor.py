@@ -44,9 +44,11 @@ class Predictor:
     load one per thread.
     """
 
-    def __init__(self, forecaster: Any, kind: str) -> None:
-        """Wraps a built forecaster (see `load_predictor` for checkpoints and ONNX files)."""
+    def __init__(self, forecaster: Any, kind: str, dtype: torch.dtype = torch.float32) -> None:
+        """Wraps a built forecaster (see `load_predictor` for checkpoints and ONNX files);
+        `dtype`: that of the TVAE's per-sample decoder layers."""
         self.kind = kind
+        self.dtype = dtype
         self.forecaster = forecaster
         self.device = torch.device("cpu")  # ONNX Runtime, and modules without tensors
         if isinstance(forecaster, torch.nn.Module):
@@ -119,45 +121,60 @@ class Predictor:
 
     # --- sampling --------------------------------------------------------------------------------
     def forecast(self, queries: list[GridQuery], n_samples: int, seed: int | None,
-                 pre: list[torch.Tensor] | None = None) -> list[Forecast]:
+                 pre: torch.Tensor | None = None) -> list[Forecast]:
         """Forecasts for checked queries: sample the needed grid steps, interpolate, check.
         `pre`: the TVAE's first-layer pre-activations when a streaming session has them."""
-        needed = np.concatenate([np.concatenate([q.step, q.step[q.frac > 0] + 1])
-                                 for q in queries])
-        steps = needed if (needed[1:] > needed[:-1]).all() else np.unique(needed)  # (R,)
-        values = torch.from_numpy(np.stack([q.values for q in queries])).float()  # (B, T, D)
-        mask = torch.from_numpy(np.stack([q.mask for q in queries]))  # (B, T)
-        steps_t = torch.from_numpy(steps).to(self.device)
+        if len(queries) == 1:  # the control-loop case: no stacking
+            q = queries[0]
+            steps = q.step if not q.frac.any() else np.union1d(q.step, q.step[q.frac > 0] + 1)
+            values, mask, span = q.values[None], q.mask[None], q.span
+        else:
+            steps = np.concatenate([np.concatenate([q.step, q.step[q.frac > 0] + 1])
+                                    for q in queries])
+            values = np.stack([q.values for q in queries])
+            mask = np.stack([q.mask for q in queries])
+            span = (min(q.span[0] for q in queries), max(q.span[1] for q in queries))
+        if not (steps[1:] > steps[:-1]).all():
+            steps = np.unique(steps)  # (R,) sorted distinct
         with torch.inference_mode():
-            grid = self._sample(values.to(self.device), mask.to(self.device), steps_t,
-                                     n_samples, seed, _observed_span(mask.numpy()), pre)
+            sampler = self.sampler()
+            grid = self._sample(sampler, torch.from_numpy(values).to(self.device, torch.float32),
+                                torch.from_numpy(mask).to(self.device),
+                                torch.from_numpy(steps).to(self.device), n_samples, seed, span,
+                                pre)
             if not bool(torch.isfinite(grid.sum())):  # one reduction: NaN/inf propagate
                 raise ValueError("the model's prediction is not finite for this input (are the "
                                  "observations far outside what it was trained on?)")
-            noise = self.forecaster.noise_var.detach().cpu().numpy()
-            return [Forecast(q.pred_times, _interpolate(grid[:, b], steps, q), noise)
-                    for b, q in enumerate(queries)]
+        noise = self.forecaster.noise_var.detach().cpu().numpy() if sampler is None else \
+            sampler.noise_var
+        return [Forecast(q.pred_times, _interpolate(grid[:, b], steps, q), noise)
+                for b, q in enumerate(queries)]
 
-    def _sample(self, values: torch.Tensor, mask: torch.Tensor, steps: torch.Tensor,
-                n_samples: int, seed: int | None, span: tuple[int, int] | None = None,
-                pre: list[torch.Tensor] | None = None) -> torch.Tensor:
+    def sampler(self) -> Any:
+        """The latent-noise sampling path (`TVAESampler`, or the ONNX model), else None."""
+        f = self.forecaster
+        return f.sampler(self.dtype) if hasattr(f, "sampler") else None
+
+    def _sample(self, sampler: Any, values: torch.Tensor, mask: torch.Tensor,
+                steps: torch.Tensor, n_samples: int, seed: int | None,
+                span: tuple[int, int] | None = None,
+                pre: torch.Tensor | None = None) -> torch.Tensor:
         """(B, T, D) metres + (B, T) mask → samples (S, B, R, D) metres at grid `steps` (R,).
 
         Latent-noise models get their standard-normal draws here, other kinds draw their own;
         seeded, every trajectory gets the same draws, so that its samples do not depend on the
         batch.
         """
-        f = self.forecaster
         batch = len(values)
         gen = self._fresh if seed is None else self._seeded.manual_seed(seed)
-        if hasattr(f, "sample_steps"):
-            shape = (n_samples, batch if seed is None else 1, f.latent_dim)
+        if sampler is not None:
+            shape = (n_samples, batch if seed is None else 1, sampler.latent_dim)
             eps = torch.randn(shape, generator=gen, device=self.device).expand(-1, batch, -1)
             if pre is not None:
-                return f.sample_latents(f.summarise(pre), eps, steps)
-            return f.sample_steps(values, mask, eps, steps, span)
-        return f.sample(values, mask, n_samples, None if seed is None else gen
-                        ).index_select(2, steps)
+                return sampler.sample_latents(sampler.summarise(pre), eps, steps)
+            return sampler.sample_steps(values, mask, eps, steps, span)
+        return self.forecaster.sample(values, mask, n_samples, None if seed is None else gen
+                                      ).index_select(2, steps)
 
     def check_samples(self, n_samples: Any, batch: int) -> int:
         n = check_count("n_samples", n_samples, minimum=2)
@@ -167,12 +184,6 @@ class Predictor:
                 f"limit of {MAX_DRAWS} per call: ask for fewer samples or split the batch"
             )
         return n
-
-
-def _observed_span(mask: np.ndarray) -> tuple[int, int]:
-    """Grid steps [lo, hi) holding every observation of a (B, T) mask ((0, 0) when none)."""
-    seen = np.flatnonzero(mask.any(0))
-    return (int(seen[0]), int(seen[-1]) + 1) if len(seen) else (0, 0)
 
 
 def _interpolate(grid: torch.Tensor, steps: np.ndarray, q: GridQuery) -> np.ndarray:
@@ -229,6 +240,4 @@ def load_predictor(
     except (KeyError, RuntimeError, TypeError, ValueError) as exc:
         raise ValueError(f"{path}: checkpoint does not match its {kind} model: {exc}") from None
     forecaster.to(device)
-    if dtype != "float32":
-        forecaster.set_compute_dtype(_COMPUTE_DTYPES[dtype])
-    return Predictor(forecaster, kind)
+    return Predictor(forecaster, kind, _COMPUTE_DTYPES[dtype])

@@ -8,6 +8,7 @@ and, for observations, the row.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -28,6 +29,12 @@ class GridQuery:
     pred_times: np.ndarray  # (K,) seconds
     step: np.ndarray  # (K,) int64 grid step at or before each asked time
     frac: np.ndarray  # (K,) float64 in [0, 1): weight of step + 1
+
+    @cached_property
+    def span(self) -> tuple[int, int]:
+        """Grid steps [lo, hi) holding every observation ((0, 0) when none)."""
+        seen = np.flatnonzero(self.mask)
+        return (int(seen[0]), int(seen[-1]) + 1) if len(seen) else (0, 0)
 
 
 class QueryChecker:

@@ -36,14 +36,13 @@ class Session:
                                             "")[0]
         self.times: list[float] = []
         self.obs: list[np.ndarray] = []
-        net = predictor.forecaster
-        self._incremental = hasattr(net, "step_terms")
+        self._sampler = predictor.sampler()
+        self._incremental = hasattr(self._sampler, "step_term")
         n, dim = checker.n_steps, checker.dim
         self._sums = np.zeros((n, dim))  # per grid step: sum and count of its observations
         self._counts = np.zeros(n, dtype=np.int64)
         if self._incremental:
-            with torch.inference_mode():
-                self._pre = [layer.bias.detach().clone()[None] for layer in net.input_layers]
+            self._pre = self._sampler.b_in.clone()[None]  # (1, H): first-layer pre-activations
 
     def observe(self, t: float, xyz: Any) -> None:
         """Add one observation (D,) at time t, not before the previous one (NaN = missing)."""
@@ -67,14 +66,11 @@ class Session:
 
     def _update(self, step: int, old: np.ndarray | None, new: np.ndarray) -> None:
         """Replace grid step `step`'s term (its mean moved from `old` to `new`, in metres)."""
-        net = self.predictor.forecaster
+        sampler = self._sampler
         with torch.inference_mode():
-            terms = net.step_terms(step, net.scaler.forward(torch.from_numpy(new).float()), 1.0)
+            self._pre += sampler.step_term(step, torch.from_numpy(new).float())
             if old is not None:
-                gone = net.step_terms(step, net.scaler.forward(torch.from_numpy(old).float()),
-                                      1.0)
-                terms = [a - b for a, b in zip(terms, gone, strict=True)]
-            self._pre = [p + d[None] for p, d in zip(self._pre, terms, strict=True)]
+                self._pre -= sampler.step_term(step, torch.from_numpy(old).float())
 
     def predict(self, pred_times: Any, n_samples: int = 30, seed: int | None = None) -> Forecast:
         """The forecast from the observations so far, equal to `predictor.predict` on them."""

@@ -8,21 +8,13 @@ the training set's per-axis mean and std, which it keeps as buffers.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import torch
 from torch import nn
 
 from tvae.forecaster import ForecasterConfig
 from tvae.nets.common import Standardizer, gaussian_nll, mlp
-
-LOGVAR_MAX = 20.0  # cap of the latent log-variance when sampling for predictions
-
-
-class _Layers(NamedTuple):
-    encoder: tuple[nn.Module, ...]
-    past: tuple[nn.Module, ...] | None  # None for TVAE CI
-    head: tuple[nn.Module, ...]  # ReLU, hidden layers, output layer
+from tvae.nets.tvae_sampler import LOGVAR_MAX, TVAESampler
 
 
 @dataclass(frozen=True)
@@ -34,6 +26,9 @@ class TVAEConfig(ForecasterConfig):
     decoder_hidden: tuple[int, ...] = (512, 128)
     decoder_out_hidden: tuple[int, ...] = (1024,)
     conditional_independence: bool = False
+    # post-hoc calibration: predictions draw z = μ + τ·σ·ε with τ fitted on validation
+    # flights (`tvae.calibration`); 1.0 is the trained model as it is
+    latent_temperature: float = 1.0
 
     @property
     def variant(self) -> str | None:
@@ -47,6 +42,9 @@ class TVAEConfig(ForecasterConfig):
             if not sizes or not all(s > 0 for s in sizes):
                 raise ValueError(f"{name} must be a non-empty list of positive integers, "
                                  f"got {list(sizes)}")
+        if not 0 < self.latent_temperature < float("inf"):
+            raise ValueError(f"latent_temperature must be a positive number, got "
+                             f"{self.latent_temperature}")
 
 
 class TrajectoryVAE(nn.Module):
@@ -101,159 +99,36 @@ class TrajectoryVAE(nn.Module):
 
     def decode(self, z: torch.Tensor, past: torch.Tensor | None) -> torch.Tensor:
         """z (..., B, Z) and past features (B, H) → ŷ (..., B, T, D), standardised units."""
-        return self.decode_steps(z, None if past is None else self.past_in(past))
+        h = self.z_in(z)  # (..., B, W)
+        if past is not None:
+            h = h + self.past_in(past)
+        return self.head(h).unflatten(-1, (self.n_steps, self.dim))
 
-    # --- prediction: the same functions, restricted to what a query needs ----------------------
-    @property
-    def input_layers(self) -> tuple[nn.Linear, ...]:
-        """The first Linear of the encoder and of the past branch: each is a sum over grid
-        steps of W_t [x_t, m_t], which is what streaming updates one step at a time."""
-        layers = self._layers()
-        return tuple(net[0] for net in (layers.encoder, layers.past) if net is not None)
+    # --- prediction ---------------------------------------------------------------------------
+    def decode_draws(self, values: torch.Tensor, mask: torch.Tensor,
+                     eps: torch.Tensor) -> torch.Tensor:
+        """The sampling path in plain module calls, for standard-normal draws eps (S, B, Z):
+        (B, T, D) metres + (B, T) mask → (S, B, T, D) metres. What ONNX export traces, and the
+        reference that the faster `sampler()` is tested against."""
+        mu, logvar = self.encode(values, mask)
+        std = torch.exp(0.5 * logvar.clamp(max=LOGVAR_MAX)) * self.config.latent_temperature
+        z = mu + std * eps
+        return self.scaler.inverse(self.decode(z, self.past_features(values, mask)))
 
-    def _layers(self) -> _Layers:
-        """The sub-networks' layers as plain tuples, made once: slicing an nn.Sequential
-        builds a new module on every call, which a sub-millisecond prediction notices."""
-        layers = self.__dict__.get("_layer_tuples")
-        if layers is None:
-            past = None if self.past_net is None else tuple(self.past_net)
-            layers = _Layers(tuple(self.encoder), past, (self.head[0], *self.head[1]))
-            self.__dict__["_layer_tuples"] = layers
-        return layers
-
-    def _forward(self, layers: tuple[nn.Module, ...], h: torch.Tensor) -> torch.Tensor:
-        for layer in layers:
-            h = self._linear(layer, h) if isinstance(layer, nn.Linear) else layer(h)
-        return h
-
-    def preactivations(
-        self, values: torch.Tensor, mask: torch.Tensor, span: tuple[int, int] | None = None
-    ) -> list[torch.Tensor]:
-        """First-layer pre-activations (B, H) of each input layer.
-
-        span = (lo, hi): every observation lies on steps lo..hi-1, so only those weight columns
-        are read (the input is zero elsewhere): the exact sum at a fraction of the memory.
-        """
-        flat = self._flat_input(values, mask)  # (B, T·(D+1))
-        if span is None:
-            return [self._linear(layer, flat) for layer in self.input_layers]
-        cols = slice(span[0] * (self.dim + 1), span[1] * (self.dim + 1))
-        return [self._linear(layer, flat[:, cols], inputs=cols) for layer in self.input_layers]
-
-    def step_terms(self, step: int, x: torch.Tensor, flag: float) -> list[torch.Tensor]:
-        """One grid step's term W_t [x, flag] (H,) of each input layer; x (D,) standardised.
-        (Inference only: it reads the cached (in, out) weights, where a step is D+1 rows.)"""
-        rows = slice(step * (self.dim + 1), (step + 1) * (self.dim + 1))
-        inp = torch.cat([x, x.new_full((1,), flag)])  # (D+1,)
-        return [inp @ self._in_out_weight(layer)[rows] for layer in self.input_layers]
-
-    def summarise(
-        self, pre: list[torch.Tensor]
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """Pre-activations → latent mean (B, Z), capped log-variance (B, Z) and the past's
-        term of the first decoder layer (B, W) (None for TVAE CI).
-
-        The log-variance is capped at LOGVAR_MAX (σ_z ≤ e^10, far beyond trained values) so
-        that bounded input gives bounded samples: a ReLU net is piecewise linear, exp is not.
-        """
-        layers = self._layers()
-        h = self._forward(layers.encoder[1:], pre[0])
-        logvar = self._linear(self.enc_logvar, h).clamp(max=LOGVAR_MAX)
-        past = None if layers.past is None else self._linear(
-            self.past_in, self._forward(layers.past[1:], pre[1]))
-        return self._linear(self.enc_mean, h), logvar, past
-
-    def decode_steps(
-        self, z: torch.Tensor, past_term: torch.Tensor | None, steps: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """z (..., B, Z) and the past's term (B, W) → ŷ (..., B, R, D) standardised, at the
-        sorted distinct grid `steps` (R,) (all T steps when None).
-
-        Only the output layer's units of those steps are computed: a contiguous slice when the
-        steps are dense, a gather when they are few and scattered.
-        """
-        h = self._linear(self.z_in, z.to(self.compute_dtype))
-        if past_term is not None:
-            h = h + past_term.to(h.dtype)
-        *hidden, out = self._layers().head
-        h = self._forward(hidden, h)  # ReLU, then the hidden layers beyond the first
-        if steps is None:
-            return self._linear(out, h).float().unflatten(-1, (self.n_steps, self.dim))
-        lo, hi = int(steps[0]), int(steps[-1]) + 1
-        if 2 * len(steps) > hi - lo:  # dense: compute the span, drop the few extra steps
-            y = self._linear(out, h, slice(lo * self.dim, hi * self.dim))
-            y = y.float().unflatten(-1, (hi - lo, self.dim))
-            return y if len(steps) == hi - lo else y.index_select(-2, steps - lo)
-        units = (steps[:, None] * self.dim + torch.arange(self.dim, device=steps.device))
-        return self._linear(out, h, units.flatten()).float().unflatten(-1, (len(steps), self.dim))
-
-    def _linear(
-        self,
-        layer: nn.Linear,
-        x: torch.Tensor,
-        units: slice | torch.Tensor | None = None,
-        inputs: slice | None = None,
-    ) -> torch.Tensor:
-        """layer(x) (..., in) → (..., out), restricted to output `units` when given; with
-        `inputs`, x holds only those input columns (the others are zero).
-
-        Without autograd it multiplies by a cached (in, out) copy of the weight: MKL's GEMM is
-        ~1.4x faster on that layout than on the (out, in) one that F.linear passes (measured
-        for 30 × 1024 × 648), and a block of inputs is a contiguous block of its rows.
-        """
-        bias = layer.bias
-        if torch.is_grad_enabled():  # training: the live weights
-            weight = layer.weight if inputs is None else layer.weight[:, inputs]
-            if units is not None:
-                weight, bias = weight[units], None if bias is None else bias[units]
-            return nn.functional.linear(x, weight, bias)
-        if isinstance(units, torch.Tensor):  # a few scattered units: gather whole rows of
-            weight = layer.weight.index_select(0, units).t()  # the (out, in) weight instead
-            bias = bias.index_select(0, units)
-        else:
-            weight = self._in_out_weight(layer)
-            if inputs is not None:
-                weight = weight[inputs]
-            if units is not None:
-                weight, bias = weight[:, units], bias[units]
-        flat = x if x.dim() == 2 else x.flatten(0, -2)
-        y = flat @ weight if bias is None else torch.addmm(bias, flat, weight)
-        return y if x.dim() == 2 else y.unflatten(0, x.shape[:-1])
-
-    def _in_out_weight(self, layer: nn.Linear) -> torch.Tensor:
-        """layer.weight as a contiguous (in, out) matrix, rebuilt when the weight changes (new
-        storage, or an in-place update that bumps its version), so training and reloading
-        never see a stale copy."""
-        w = layer.weight
-        key = (w.data_ptr(), w._version, w.dtype)
-        cache = self.__dict__.setdefault("_weight_in_out", {})
-        if cache.get(id(layer), (None,))[0] != key:
-            cache[id(layer)] = (key, w.detach().t().contiguous())
-        return cache[id(layer)][1]
-
-    def sample_steps(
-        self,
-        values: torch.Tensor,
-        mask: torch.Tensor,
-        eps: torch.Tensor,
-        steps: torch.Tensor | None = None,
-        span: tuple[int, int] | None = None,
-    ) -> torch.Tensor:
-        """The sampling path for given draws: (B, T, D) metres + (B, T) mask + eps (S, B, Z)
-        → (S, B, R, D) metres at `steps` (see `preactivations` for `span`)."""
-        return self.sample_latents(self.summarise(self.preactivations(values, mask, span)),
-                                   eps, steps)
-
-    def sample_latents(
-        self,
-        summary: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None],
-        eps: torch.Tensor,
-        steps: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """Trajectories for given standard-normal draws eps (S, B, Z): (S, B, R, D) metres."""
-        mu, logvar, past = summary
-        z = mu + torch.exp(0.5 * logvar) * eps  # (S, B, Z)
-        return self.scaler.inverse(self.decode_steps(z, past, steps))
+    def sampler(self, dtype: torch.dtype = torch.float32) -> TVAESampler:
+        """The sampling path with weights laid out for prediction (`tvae.nets.tvae_sampler`),
+        made once and rebuilt when a weight changes (new storage or an in-place update), so
+        training and reloading never see a stale copy."""
+        params = self.__dict__.get("_param_list")
+        if params is None:  # .to() and load_state_dict keep the Parameter objects
+            params = self.__dict__["_param_list"] = list(self.parameters())
+        key = tuple((t.data_ptr(), t._version)  # buffers are new tensors after .to(): fetch
+                    for t in (*params, self.scaler.loc, self.scaler.scale))
+        samplers = self.__dict__.setdefault("_samplers", {})  # dtype → (key, sampler)
+        if samplers.get(dtype, (None,))[0] != key:
+            with torch.no_grad():
+                samplers[dtype] = (key, TVAESampler(self, dtype))
+        return samplers[dtype][1]
 
     def loss_terms(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Negative ELBO per trajectory, averaged over the batch, and its two terms.
@@ -290,22 +165,7 @@ class TrajectoryVAE(nn.Module):
         """
         eps = torch.randn((n_samples, len(values), self.latent_dim), generator=generator,
                           device=values.device)
-        return self.sample_steps(values, mask, eps)
-
-    @property
-    def compute_dtype(self) -> torch.dtype:
-        """dtype of the per-sample decoder layers; everything else stays float32."""
-        return self.z_in.weight.dtype
-
-    def set_compute_dtype(self, dtype: torch.dtype) -> TrajectoryVAE:
-        """Run the per-sample decoder layers (most of the prediction's FLOPs) in `dtype`.
-
-        bfloat16 is ~3x faster on CPUs with AMX, at ~0.4 % relative rounding of the
-        standardised outputs; the encoder, scaling and outputs stay float32.
-        """
-        self.z_in.to(dtype)
-        self.head.to(dtype)
-        return self
+        return self.sampler().sample_steps(values, mask.bool(), eps)
 
     @property
     def noise_var(self) -> torch.Tensor:

@@ -1,0 +1,169 @@
+"""The TVAE's sampling path for prediction: the same functions as `TrajectoryVAE.encode` and
+`decode`, with weights laid out once for the fewest, fastest operations.
+
+A prediction for one trajectory is ~10 small matrix products and one large one (the output
+layer, 30 samples × 1024 × 3·R); at sub-millisecond budgets the per-operation overhead of
+nn.Module calls and layout copies costs as much as the arithmetic. So the sampler keeps:
+- the encoder's and the past branch's first layers as one (T·(D+1), H_e + H_p) matrix, of
+  which a query reads only the rows of its observed steps (the input is zero elsewhere);
+- the latent mean and log-variance layers as one product;
+- the z-independent part of the first decoder layer (past term + bias) computed once per
+  trajectory, not once per sample;
+- the output layer in the layout MKL multiplies fastest for its dtype, sliced to the asked
+  grid steps, with the de-standardisation fused into one multiply-add.
+Shapes: B trajectories, S samples, T grid steps, D dimensions, Z latent size, R decoded steps.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+from torch import nn
+
+if TYPE_CHECKING:
+    from tvae.nets.tvae import TrajectoryVAE
+
+LOGVAR_MAX = 20.0  # cap of the latent log-variance when sampling for predictions
+
+
+def _dense(net: nn.Module) -> list[nn.Linear]:
+    """The Linear layers of a (nested) nn.Sequential of Linear and ReLU, in order."""
+    return [m for m in net.modules() if isinstance(m, nn.Linear)]
+
+
+def _in_out(layer: nn.Linear, dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, ...]:
+    """(in, out) weight and bias: MKL's float32 GEMM is ~1.4x faster on that layout than on the
+    (out, in) one that F.linear passes (measured for 30 × 1024 × 648)."""
+    w = layer.weight.detach().t().contiguous().to(dtype)
+    return w, None if layer.bias is None else layer.bias.detach().to(dtype)
+
+
+class TVAESampler:
+    """Frozen copy of a TrajectoryVAE's sampling path; `dtype` is that of the per-sample layers
+    after the first (bfloat16: ~2x faster on CPUs with AMX, 2^-9 relative rounding)."""
+
+    def __init__(self, net: TrajectoryVAE, dtype: torch.dtype = torch.float32) -> None:
+        self.n_steps, self.dim, self.latent_dim = net.n_steps, net.dim, net.latent_dim
+        self.dtype = dtype
+        enc, past = _dense(net.encoder), None if net.past_net is None else _dense(net.past_net)
+        first = [enc[0]] if past is None else [enc[0], past[0]]
+        self.w_in = torch.cat([m.weight.detach() for m in first]).t().contiguous()  # (T(D+1), H)
+        self.b_in = torch.cat([m.bias.detach() for m in first])  # (H,)
+        self.split = enc[0].out_features  # columns of the encoder; the rest: the past branch
+        self.encoder = [_in_out(m) for m in enc[1:]]
+        stats = torch.cat([net.enc_mean.weight, net.enc_logvar.weight]).detach()
+        self.stats = (stats.t().contiguous(),
+                      torch.cat([net.enc_mean.bias, net.enc_logvar.bias]).detach())
+        self.log_temperature = 2.0 * math.log(net.config.latent_temperature)  # added to logvar
+        self.past = None if past is None else [_in_out(m) for m in past[1:]]
+        self.past_in = None if net.past_in is None else _in_out(net.past_in)[0]
+        self.z_in = _in_out(net.z_in)  # float32: its input is narrow, its cost small
+        *hidden, out = _dense(net.head)
+        self.hidden = [_in_out(m, dtype) for m in hidden]
+        # a block of steps: float32 multiplies fastest (in, out), bfloat16 (out, in) (its
+        # transpose is a view); a few scattered steps: gather whole rows of (out, in)
+        self.w_rows = out.weight.detach().to(dtype)  # (T·D, W)
+        self.w_out = self.w_rows.t().contiguous() if dtype == torch.float32 else self.w_rows.t()
+        self.b_out = out.bias.detach().to(dtype)
+        self.axis_loc, self.axis_scale = net.scaler.loc.clone(), net.scaler.scale.clone()  # (D,)
+        self.loc = self.axis_loc.repeat(net.n_steps)  # (T·D,): per output unit
+        self.scale = self.axis_scale.repeat(net.n_steps)
+        self._unit_consts = torch.stack([self.loc, self.scale])  # (2, T·D), gathered together
+        self.noise_var = net.noise_var.detach().cpu().numpy().astype(np.float64)  # (D,)
+
+    # --- the encoder side: once per trajectory ------------------------------------------------
+    def preactivations(self, values: torch.Tensor, mask: torch.Tensor,
+                       span: tuple[int, int] | None = None) -> torch.Tensor:
+        """(B, T, D) metres + (B, T) bool mask → first-layer pre-activations (B, H_e + H_p).
+
+        Only the weight rows of the observed steps lo..hi-1 are read (the input is zero
+        elsewhere); `span` = (lo, hi) when the caller knows it, else it is found from the mask.
+        """
+        if span is None:
+            seen = torch.nonzero(mask.any(0)).flatten().tolist()
+            span = (seen[0], seen[-1] + 1) if seen else (0, 0)
+        lo, hi = span
+        if hi <= lo:  # nothing observed
+            return self.b_in.expand(len(values), -1)
+        m = mask[:, lo:hi, None].to(values.dtype)  # (B, n, 1)
+        x = (values[:, lo:hi] - self.axis_loc) / self.axis_scale * m
+        flat = torch.cat([x, m], dim=-1).flatten(1)  # (B, n·(D+1))
+        return torch.addmm(self.b_in, flat, self.w_in[lo * (self.dim + 1):hi * (self.dim + 1)])
+
+    def step_term(self, step: int, x: torch.Tensor) -> torch.Tensor:
+        """One observed grid step's term W_t [x_t, 1] (H_e + H_p,) for x (D,) in metres: the
+        pre-activations are the bias plus a sum of these, which streaming updates in place."""
+        inp = torch.cat([(x - self.axis_loc) / self.axis_scale, x.new_ones(1)])
+        return inp @ self.w_in[step * (self.dim + 1):(step + 1) * (self.dim + 1)]
+
+    def summarise(self, pre: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Pre-activations (B, H) → latent mean (B, Z), capped log-variance (B, Z) and the
+        z-independent part of the first decoder layer (B, W).
+
+        The log-variance is capped at LOGVAR_MAX (σ_z ≤ e^10, far beyond trained values) so
+        that bounded input gives bounded samples: a ReLU net is piecewise linear, exp is not.
+        """
+        h = _layers(pre[:, :self.split].relu(), self.encoder)
+        stats = torch.addmm(self.stats[1], h, self.stats[0])  # (B, 2Z)
+        mu, logvar = stats[:, :self.latent_dim], stats[:, self.latent_dim:]
+        if self.past is None:  # TVAE CI: the decoder does not see the past
+            return mu, logvar.clamp(max=LOGVAR_MAX), self.z_in[1][None]
+        hp = _layers(pre[:, self.split:].relu(), self.past)
+        return mu, logvar.clamp(max=LOGVAR_MAX), torch.addmm(self.z_in[1], hp, self.past_in)
+
+    # --- the decoder side: once per sample ----------------------------------------------------
+    def decode(self, z: torch.Tensor, first: torch.Tensor,
+               steps: torch.Tensor | None = None) -> torch.Tensor:
+        """z (S, B, Z) + the first layer's z-independent part (B, W) → (S, B, R, D) metres at
+        the sorted distinct grid `steps` (R,) (all T when None).
+
+        Only the output units of those steps are computed: a contiguous slice when the steps
+        are dense (the few extra ones are dropped), a gather when they are few and scattered.
+        """
+        h = (z @ self.z_in[0]).add_(first).relu_()  # (S, B, W)
+        h = _layers(h.to(self.dtype), self.hidden)
+        if steps is None:
+            return self._out(h, slice(None), self.n_steps)
+        lo, hi = int(steps[0]), int(steps[-1]) + 1
+        if 2 * len(steps) > hi - lo:  # dense
+            y = self._out(h, slice(lo * self.dim, hi * self.dim), hi - lo)
+            return y if len(steps) == hi - lo else y.index_select(-2, steps - lo)
+        units = (steps[:, None] * self.dim + torch.arange(self.dim, device=steps.device))
+        return self._out(h, units.flatten(), len(steps))
+
+    def _out(self, h: torch.Tensor, units: slice | torch.Tensor, n: int) -> torch.Tensor:
+        """Output units (S, B, W) → (S, B, n, D) float32 metres."""
+        if isinstance(units, slice):
+            w, b, loc, scale = self.w_out[:, units], self.b_out[units], self.loc[units], \
+                self.scale[units]
+        else:
+            w, b = self.w_rows.index_select(0, units).t(), self.b_out.index_select(0, units)
+            loc, scale = self._unit_consts.index_select(1, units)
+        y = torch.addmm(b, h.flatten(0, 1), w)  # (S·B, n·D)
+        return torch.addcmul(loc, y, scale).view(*h.shape[:2], n, self.dim)  # float32 metres
+
+    def sample_latents(self, summary: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+                       eps: torch.Tensor, steps: torch.Tensor | None = None) -> torch.Tensor:
+        """Trajectories (S, B, R, D) metres for standard-normal draws eps (S, B, Z)."""
+        mu, logvar, first = summary
+        if self.log_temperature:  # τσ = exp(0.5 (logvar + 2 log τ))
+            logvar = logvar + self.log_temperature
+        return self.decode(torch.addcmul(mu, (0.5 * logvar).exp_(), eps), first, steps)
+
+    def sample_steps(self, values: torch.Tensor, mask: torch.Tensor, eps: torch.Tensor,
+                     steps: torch.Tensor | None = None,
+                     span: tuple[int, int] | None = None) -> torch.Tensor:
+        """(B, T, D) metres + (B, T) bool mask + eps (S, B, Z) → (S, B, R, D) metres at
+        `steps` (see `preactivations` for `span`)."""
+        return self.sample_latents(self.summarise(self.preactivations(values, mask, span)),
+                                   eps, steps)
+
+
+def _layers(h: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    """Dense layers (weight (in, out), bias), each followed by a ReLU."""
+    for w, b in layers:
+        h = torch.addmm(b, h.flatten(0, -2), w).view(*h.shape[:-1], -1).relu_()
+    return h
