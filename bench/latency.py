@@ -8,7 +8,8 @@ nothing; run it on a quiet machine).
 The query: one simulated flight, --given (30) observations, the rest of the horizon asked for
 at every grid step (186 steps by default), --samples (30) samples, one CPU thread, --calls
 calls per row, the rows of one model timed in turn (blocks of 50 consecutive calls of each,
-see `time_interleaved`) so that load changes on the machine hit them alike. Rows per TVAE variant and dtype:
+see `time_interleaved`) so that load changes on the machine hit them alike.
+Rows per TVAE variant and dtype:
   predict           `Predictor.predict` (checks, gridding, decoding the asked steps)
   predict+moments   the same, then reading `mean` and `cov` (lazy on the Forecast)
   predict, 5 times  five prediction times spread over the rest of the horizon
