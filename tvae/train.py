@@ -94,6 +94,8 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
         if ckpt_cb is not None and ckpt_cb.best_model_score is not None:
             metrics[f"best/{ckpt_cb.monitor}"] = float(ckpt_cb.best_model_score)
         best = ckpt_cb.best_model_path if ckpt_cb is not None else ""
+        if (cfg.get("calibration") or {}).get("enabled"):
+            metrics.update(_calibrate(cfg, trainer, model, datamodule, best, record))
         if cfg.get("test"):
             test_metrics = trainer.test(model, datamodule=datamodule,
                                         ckpt_path=best or None, verbose=True)
@@ -127,6 +129,38 @@ def _save_fitted(trainer: L.Trainer, ckpt_cb: ModelCheckpoint) -> None:
     trainer.save_checkpoint(best)
     if ckpt_cb.save_last:
         trainer.save_checkpoint(last)
+
+
+def _calibrate(cfg: DictConfig, trainer: L.Trainer, model: ForecastModule, datamodule: Any,
+               best: str, record: RunRecord) -> dict[str, float]:
+    """`calibration.enabled`: the TVAE's latent temperature fitted on the validation flights
+    (`tvae.calibration`) and written into the best checkpoint, which the test, the figure and
+    every later use then read; the in-memory model samples with it too. Other kinds have no
+    temperature and are left as they are."""
+    from tvae.calibration import KEY, calibrate_checkpoint, with_temperature
+
+    if KEY not in model.hparams["config"]:
+        log.info("calibration.enabled: a %s model has no latent temperature; not calibrated",
+                 model.model_name)
+        return {}
+    if not best:
+        raise ValueError("calibration.enabled writes the fitted temperature into the best "
+                         "checkpoint, and this run has none (callbacks=default keeps one)")
+    settings, out = cfg.calibration, {}
+    if rank_zero_only.rank == 0:  # one writer; under DDP the others wait for the file
+        result = calibrate_checkpoint(
+            best, best, [(f.times, f.positions) for f in datamodule.val_flights],
+            list(settings.given), int(settings.n_samples), int(settings.seed))
+        log.info("calibration: %s", result.describe())
+        out = result.metrics()
+        if record.logger is not None:
+            for key, value in out.items():
+                record.logger.experiment.log_metric(record.run_id, key, value)
+    trainer.strategy.barrier("calibration")
+    tau = read_checkpoint(best)["hyper_parameters"]["config"][KEY]
+    model.forecaster = with_temperature(model.forecaster, model.kind, tau)
+    model.hparams["config"] = model.forecaster.config.to_dict()
+    return out
 
 
 def _make_logger(cfg: DictConfig, model: ForecastModule, datamodule: Any,

@@ -13,3 +13,5 @@ trainer:
 data:
   rotation_deg: 45.0
   translation: [0.6, 0.8, 0.0]
+calibration:
+  enabled: true   # TVAE: latent temperature fitted on the validation flights (tvae.calibration)

@@ -1,0 +1,14 @@
+# `tvae-calibrate ckpt=<checkpoint path> [out=<path>]`: fit a TVAE's latent temperature on the
+# validation flights of `data` (give the data it was trained on, e.g. data=real) and write the
+# checkpoint with it (default out: <ckpt stem>.calibrated.ckpt beside the input).
+defaults:
+  - data: sim
+  - paths: default
+  - scoring: default
+  - calibration: default
+  - hydra: default
+  - _self_
+
+task_name: calibrate
+ckpt: null
+out: null

@@ -1,0 +1,164 @@
+"""Post-hoc calibration (tvae.calibration): the fitted latent temperature makes the validation
+coverage nominal from either side, the written checkpoint loads, errors say what is wrong, and
+training with calibration.enabled stores it in the best checkpoint before the test."""
+
+from pathlib import Path
+
+import hydra
+import numpy as np
+import pytest
+import torch
+
+from tests.conftest import TINY
+from tvae import load_predictor, metrics
+from tvae.calibration import (
+    NOMINAL,
+    Calibration,
+    CalibrationError,
+    calibrate,
+    calibrate_checkpoint,
+)
+from tvae.checkpoint import read_checkpoint
+from tvae.train import run_training
+
+GIVEN = (10, 30, 50)
+TOLERANCE = 0.01  # |validation coverage - nominal| after calibration (~6000 z-scores)
+# the tiny model's learned noise covers more than nominal by itself after 2 epochs; with a small
+# sensor noise (log-variance, standardised units) the latent spread decides the coverage. Its
+# latent barely moves the 2-epoch decoder, so nominal needs τ ≈ 10: τ = 30 starts over-dispersed
+# (~75 %), τ = 3 under-dispersed (~40 %)
+SHARP_LOG_NOISE = -8.0
+OVER, UNDER = 30.0, 3.0
+
+
+def _variant(src: Path, dst: Path, tau: float | None = None, log_noise: float | None = None,
+             kind: str | None = None) -> Path:
+    ckpt = torch.load(src, weights_only=True)
+    if tau is not None:
+        ckpt["hyper_parameters"]["config"]["latent_temperature"] = tau
+    if log_noise is not None:
+        ckpt["state_dict"]["forecaster.log_noise"].fill_(log_noise)
+    if kind is not None:
+        ckpt["tvae_format"]["kind"] = kind
+    torch.save(ckpt, dst)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def val_flights(tiny_run):
+    dm = hydra.utils.instantiate(tiny_run["cfg"].data)
+    dm.setup("fit")
+    return [(f.times, f.positions) for f in dm.val_flights]
+
+
+def _coverage(ckpt: Path, flights, seed: int = 0) -> float:
+    """Per-axis ±1σ coverage as tvae-eval computes it, pooled over GIVEN."""
+    p = load_predictor(ckpt)
+    scores = metrics.concat([metrics.forecast_flights(p, flights, n, 30, seed) for n in GIVEN])
+    return metrics.coverage(scores)["axis_1sigma"]
+
+
+@pytest.mark.parametrize("start", [OVER, UNDER])
+def test_fitted_temperature_makes_validation_coverage_nominal(tiny_run, val_flights, tmp_path,
+                                                              start):
+    ckpt = _variant(tiny_run["ckpt"], tmp_path / "in.ckpt", tau=start, log_noise=SHARP_LOG_NOISE)
+    original = ckpt.read_bytes()
+    out = tmp_path / "out.ckpt"
+    result = calibrate_checkpoint(ckpt, out, val_flights, GIVEN, n_samples=30, seed=0)
+    # over- or under-dispersed at the start: both moved to nominal
+    assert (result.before > NOMINAL + 0.03) if start == OVER else (result.before < NOMINAL - 0.2)
+    assert abs(result.after - NOMINAL) < TOLERANCE
+    assert result.initial_temperature == start and result.given == GIVEN
+    assert UNDER < result.temperature < OVER
+    # the input is untouched; the output is the same model with only τ changed, and scoring
+    # it through load_predictor, as tvae-eval does, gives the reported coverage
+    assert ckpt.read_bytes() == original
+    src, new = read_checkpoint(ckpt), read_checkpoint(out)
+    assert new["hyper_parameters"]["config"] == {**src["hyper_parameters"]["config"],
+                                                 "latent_temperature": result.temperature}
+    for k, v in src["state_dict"].items():
+        torch.testing.assert_close(new["state_dict"][k], v, rtol=0, atol=0)
+    assert load_predictor(out).config.latent_temperature == result.temperature
+    assert _coverage(out, val_flights) == pytest.approx(result.after)
+    assert _coverage(ckpt, val_flights) == pytest.approx(result.before)
+
+
+def test_both_starts_find_the_same_temperature(tiny_run, val_flights, tmp_path):
+    taus = [calibrate_checkpoint(_variant(tiny_run["ckpt"], tmp_path / f"{t}.ckpt", tau=t,
+                                          log_noise=SHARP_LOG_NOISE), None, val_flights,
+                                 GIVEN).temperature for t in (OVER, UNDER)]
+    assert taus[0] == pytest.approx(taus[1], rel=0.01)
+    assert not list(tmp_path.glob("*.calibrated.ckpt"))  # out=None writes nothing
+
+
+def test_cli_writes_beside_the_input_and_prints_before_after(tiny_run, make_cfg, tmp_path,
+                                                             capsys):
+    ckpt = _variant(tiny_run["ckpt"], tmp_path / "best.ckpt", tau=OVER,
+                    log_noise=SHARP_LOG_NOISE)
+    cfg = make_cfg(f"ckpt={ckpt}", "data.n_train=40", "data.n_test=8", config_name="calibrate")
+    result = calibrate(cfg)
+    printed = capsys.readouterr().out
+    assert "→" in printed and f"{result.after:.1%}" in printed
+    written = tmp_path / "best.calibrated.ckpt"
+    assert load_predictor(written).config.latent_temperature == result.temperature
+    assert read_checkpoint(ckpt)["hyper_parameters"]["config"]["latent_temperature"] == OVER
+
+
+def test_cli_refuses_data_on_another_grid(tiny_run, make_cfg, tmp_path):
+    cfg = make_cfg(f"ckpt={tiny_run['ckpt']}", f"out={tmp_path / 'x.ckpt'}", "data=real",
+                   config_name="calibrate")
+    with pytest.raises(ValueError, match="is not the model's"):
+        calibrate(cfg)
+    assert not (tmp_path / "x.ckpt").exists()
+
+
+def test_errors_name_the_problem(tiny_run, val_flights, tmp_path):
+    other = _variant(tiny_run["ckpt"], tmp_path / "lstm.ckpt", kind="lstm")
+    with pytest.raises(CalibrationError, match="lstm model has no latent temperature"):
+        calibrate_checkpoint(other, None, val_flights)
+    with pytest.raises(CalibrationError, match="needs validation flights"):
+        calibrate_checkpoint(tiny_run["ckpt"], None, [])
+    with pytest.raises(CalibrationError, match="no validation flight has more than"):
+        calibrate_checkpoint(tiny_run["ckpt"], None, val_flights, given=(500,))
+    # a huge sensor noise covers everything whatever the latent spread
+    wide = _variant(tiny_run["ckpt"], tmp_path / "wide.ckpt", log_noise=6.0)
+    with pytest.raises(CalibrationError, match=r"τ from 0.01 to 1 gives 100.0% to 100.0%.*"
+                                               "noise model is too wide"):
+        calibrate_checkpoint(wide, tmp_path / "never.ckpt", val_flights)
+    assert not (tmp_path / "never.ckpt").exists()
+
+
+def test_training_stores_the_temperature_in_the_best_checkpoint(make_cfg, tmp_path,
+                                                                monkeypatch):
+    """The wiring of calibration.enabled (the fit itself is tested above; the 2-epoch model's
+    noise is too wide to reach nominal): the fitted τ goes into best.ckpt, not last.ckpt, into
+    MLflow, and the in-memory model the test runs."""
+    import mlflow
+
+    import tvae.calibration as cal
+
+    def fake_fit(config, state, flights, given, n_samples, seed):
+        assert len(flights) == 4 and list(given) == list(GIVEN) and n_samples == 30
+        return Calibration(0.5, config["latent_temperature"], 0.8, 0.68, tuple(given), 4, 900)
+
+    monkeypatch.setattr(cal, "fit_temperature", fake_fit)
+    cfg = make_cfg(*TINY, "calibration.enabled=true")
+    result = run_training(cfg)
+    best = Path(result.best_checkpoint)
+    assert read_checkpoint(best)["hyper_parameters"]["config"]["latent_temperature"] == 0.5
+    last = best.with_name("last.ckpt")
+    assert read_checkpoint(last)["hyper_parameters"]["config"]["latent_temperature"] == 1.0
+    assert result.metrics["calibration/temperature"] == 0.5
+    assert "test/err_given30" in result.metrics
+    run = mlflow.MlflowClient(cfg.paths.mlflow_uri).get_run(result.run_id)
+    assert run.data.metrics["calibration/temperature"] == 0.5
+    assert run.data.metrics["calibration/val_coverage_axis_1sigma_before"] == 0.8
+    assert run.data.metrics["calibration/val_coverage_axis_1sigma_after"] == 0.68
+
+
+def test_physics_training_is_left_uncalibrated(make_cfg):
+    cfg = make_cfg(*TINY, "model=physics", "calibration.enabled=true", "logger=none",
+                   "test=false")
+    result = run_training(cfg)
+    assert not any(k.startswith("calibration/") for k in result.metrics)
+    assert np.isfinite(result.metrics["val/err_mean"])

@@ -1,0 +1,240 @@
+"""Post-hoc calibration of a TVAE on validation flights: one latent temperature τ.
+
+Predictions draw z = μ + τ·σ·ε (`TVAEConfig.latent_temperature`). τ is fitted so that the
+per-axis ±1σ coverage of the *measurement* predictive distribution — future observations inside
+mean ± the square root of the diagonal of `measurement_cov` (sample covariance + learned sensor
+noise), exactly what `tvae.metrics.coverage` and `tvae-eval` report — is nominal (68.27 %) on
+the validation flights, pooled over several numbers of given observations. The samples use
+fixed seeds (common random numbers), so coverage is a monotone step function of τ, found by
+bracketing and bisection in log τ. A calibrated checkpoint is the same checkpoint with that one
+number of its config changed.
+
+    tvae-calibrate ckpt=outputs/train/<run>/checkpoints/best.ckpt [out=<path>] [data=real ...]
+    tvae-train ... calibration.enabled=true      # fit τ after training, before the test
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from tvae import metrics
+from tvae.checkpoint import FORMAT_KEY, read_checkpoint
+from tvae.checkpointing import save_atomically
+from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
+from tvae.forecaster import build_forecaster
+from tvae.predictor import Predictor
+
+log = logging.getLogger(__name__)
+
+NOMINAL = metrics.NOMINAL["axis_1sigma"]
+KEY = "latent_temperature"
+# the search stays inside [TAU_MIN, TAU_MAX] and stops when the bracket is this narrow
+TAU_MIN, TAU_MAX, TAU_RATIO = 1e-2, 1e2, 1.002
+Flights = Sequence[tuple[np.ndarray, np.ndarray]]
+
+
+class CalibrationError(ValueError):
+    """τ cannot be fitted: wrong model kind, no validation flights, nominal not reachable."""
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A fitted temperature and the validation coverage (per-axis ±1σ, pooled over `given`)
+    with the checkpoint's temperature (`before`) and with the fitted one (`after`)."""
+
+    temperature: float
+    initial_temperature: float
+    before: float
+    after: float
+    given: tuple[int, ...]
+    n_flights: int
+    n_points: int  # scored future observations (each counted once per axis in coverage)
+    nominal: float = NOMINAL
+
+    def metrics(self, prefix: str = "calibration/") -> dict[str, float]:
+        return {f"{prefix}temperature": self.temperature,
+                f"{prefix}initial_temperature": self.initial_temperature,
+                f"{prefix}val_coverage_axis_1sigma_before": self.before,
+                f"{prefix}val_coverage_axis_1sigma_after": self.after}
+
+    def describe(self) -> str:
+        return (f"latent temperature {self.initial_temperature:.4g} → {self.temperature:.4g}: "
+                f"per-axis ±1σ coverage on {self.n_flights} validation flights "
+                f"({self.n_points} future points, given {list(self.given)}) "
+                f"{self.before:.1%} → {self.after:.1%} (nominal {self.nominal:.1%})")
+
+
+def _tvae_parts(ckpt: dict[str, Any], source: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(config, forecaster state dict) of a TVAE checkpoint; CalibrationError for other kinds."""
+    kind = ckpt[FORMAT_KEY]["kind"]
+    config = ckpt["hyper_parameters"]["config"]
+    if kind != "tvae" or KEY not in config:
+        raise CalibrationError(f"{source}: a {kind} model has no latent temperature to "
+                               "calibrate; only TVAE checkpoints (model=tvae or tvae_ci) can be")
+    state = {k.removeprefix("forecaster."): v for k, v in ckpt["state_dict"].items()
+             if k.startswith("forecaster.")}
+    return dict(config), state
+
+
+class _Coverage:
+    """Validation coverage as a function of τ, with the same draws for every τ."""
+
+    def __init__(self, config: dict[str, Any], state: dict[str, Any], flights: Flights,
+                 given: Sequence[int], n_samples: int, seed: int) -> None:
+        self.config, self.state = config, state
+        self.n_samples, self.seed = int(n_samples), int(seed)
+        probe = self.predictor(float(config[KEY]))
+        usable = metrics.usable_lengths(flights, probe.horizon)
+        longest = max(usable, default=0)
+        self.given = tuple(int(n) for n in given if 0 < int(n) < min(longest, probe.n_steps))
+        if not self.given:
+            raise CalibrationError(
+                f"no validation flight has more than min(given) = {min(given)} observations "
+                f"inside the horizon (longest: {longest}): give smaller calibration.given")
+        skipped = sorted(set(int(n) for n in given) - set(self.given))
+        if skipped:
+            log.warning("calibration: given %s skipped (validation flights too short)", skipped)
+        self.flights = list(flights)
+        self.n_flights = sum(1 for n in usable if n > min(self.given))
+        self.n_points = 0
+        self.seen: dict[float, float] = {}
+
+    def predictor(self, tau: float) -> Predictor:
+        forecaster = build_forecaster("tvae", {**self.config, KEY: float(tau)})
+        forecaster.load_state_dict(self.state)
+        return Predictor(forecaster, "tvae")
+
+    def __call__(self, tau: float) -> float:
+        if tau not in self.seen:
+            p = self.predictor(tau)
+            scores = metrics.concat([
+                metrics.forecast_flights(p, self.flights, n, self.n_samples, self.seed)
+                for n in self.given])
+            self.n_points = len(scores.error)
+            self.seen[tau] = metrics.coverage(scores)["axis_1sigma"]
+        return self.seen[tau]
+
+
+def fit_temperature(config: dict[str, Any], state: dict[str, Any], flights: Flights,
+                    given: Sequence[int] = (10, 30, 50), n_samples: int = 30,
+                    seed: int = 0) -> Calibration:
+    """The τ whose per-axis ±1σ validation coverage is closest to nominal (CalibrationError if
+    no τ in [TAU_MIN, TAU_MAX] reaches it: the message gives the range reached)."""
+    if not flights:
+        raise CalibrationError("calibration needs validation flights, and there are none")
+    cover = _Coverage(config, state, flights, given, n_samples, seed)
+    tau0 = float(config[KEY])
+    before = cover(tau0)
+    # bracket nominal between lo (under) and hi (at or over), doubling / halving from tau0
+    lo, hi = (tau0, None) if before < NOMINAL else (None, tau0)
+    while hi is None:
+        nxt = min(2 * lo, TAU_MAX)
+        if cover(nxt) >= NOMINAL:
+            hi = nxt
+        elif nxt >= TAU_MAX:
+            raise _unreachable(cover, "under")
+        else:
+            lo = nxt
+    while lo is None:
+        nxt = max(hi / 2, TAU_MIN)
+        if cover(nxt) < NOMINAL:
+            lo = nxt
+        elif nxt <= TAU_MIN:
+            raise _unreachable(cover, "over")
+        else:
+            hi = nxt
+    while hi / lo > TAU_RATIO:
+        mid = math.sqrt(lo * hi)
+        lo, hi = (mid, hi) if cover(mid) < NOMINAL else (lo, mid)
+    tau = min((lo, hi), key=lambda t: abs(cover(t) - NOMINAL))
+    return Calibration(tau, tau0, before, cover(tau), cover.given, cover.n_flights,
+                       cover.n_points)
+
+
+def _unreachable(cover: _Coverage, side: str) -> CalibrationError:
+    """Nominal is not reached: the message gives the τ tried and the coverage range seen."""
+    taus, seen = min(cover.seen), cover.seen.values()
+    why = ("the learned sensor noise alone covers more than nominal (the noise model is too "
+           "wide for these flights)" if side == "over" else
+           "even a wide latent spread does not cover the validation flights (the mean or the "
+           "noise model is off)")
+    return CalibrationError(
+        f"no latent temperature reaches the nominal per-axis ±1σ coverage of {NOMINAL:.1%} on "
+        f"the validation flights: τ from {taus:.3g} to {max(cover.seen):.3g} gives "
+        f"{min(seen):.1%} to {max(seen):.1%} (given {list(cover.given)}); {why}")
+
+
+def calibrate_checkpoint(ckpt_path: str | Path, out: str | Path | None, flights: Flights,
+                         given: Sequence[int] = (10, 30, 50), n_samples: int = 30,
+                         seed: int = 0) -> Calibration:
+    """Fit τ on `flights` for the TVAE checkpoint at `ckpt_path` and write the checkpoint with
+    it to `out` (atomically; None: write nothing)."""
+    ckpt = read_checkpoint(ckpt_path)
+    config, state = _tvae_parts(ckpt, str(ckpt_path))
+    result = fit_temperature(config, state, flights, given, n_samples, seed)
+    if out is not None:
+        ckpt["hyper_parameters"]["config"] = {**config, KEY: result.temperature}
+        save_atomically(ckpt, out)
+    return result
+
+
+def with_temperature(forecaster: torch.nn.Module, kind: str, tau: float) -> torch.nn.Module:
+    """A copy of a TVAE forecaster that samples with latent temperature τ (same weights)."""
+    fresh = build_forecaster(kind, {**forecaster.config.to_dict(), KEY: float(tau)})
+    fresh.load_state_dict(forecaster.state_dict())
+    return fresh.to(next(forecaster.parameters()).device)
+
+
+def _validation_flights(cfg: DictConfig,
+                        config: dict[str, Any]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """cfg.data's validation flights, on the checkpoint's grid (else a ValueError)."""
+    silence_benign_warnings()
+    dm = instantiate(cfg, "data")
+    dm.setup("fit")
+    spec = dm.spec
+    if (spec.n_steps, spec.dim) != (config["n_steps"], config["dim"]) or \
+            not math.isclose(spec.dt, config["dt"], rel_tol=1e-6):
+        raise ValueError(f"the data ({spec.n_steps} steps of {spec.dt:.4g} s, D = {spec.dim}) "
+                         f"is not the model's ({config['n_steps']} steps of {config['dt']:.4g} "
+                         f"s, D = {config['dim']}): give the data it was trained on (data=real, "
+                         "data.horizon, data.rate_hz)")
+    return [(f.times, f.positions) for f in dm.val_flights]
+
+
+def calibrate(cfg: DictConfig) -> Calibration:
+    """`tvae-calibrate`: fit τ for cfg.ckpt on cfg.data's validation flights and write the
+    calibrated checkpoint to cfg.out (default: <ckpt stem>.calibrated.ckpt beside it)."""
+    if not cfg.get("ckpt"):
+        raise ValueError("give the checkpoint to calibrate: ckpt=<checkpoint path>")
+    ckpt = Path(cfg.ckpt)
+    out = Path(cfg.out) if cfg.get("out") else ckpt.with_name(f"{ckpt.stem}.calibrated.ckpt")
+    config, _ = _tvae_parts(read_checkpoint(ckpt), str(ckpt))  # before any data is read
+    settings = cfg.calibration
+    result = calibrate_checkpoint(ckpt, out, _validation_flights(cfg, config),
+                                  list(settings.given),
+                                  int(settings.n_samples), int(settings.seed))
+    print(result.describe())
+    print(f"written: {out}")
+    return result
+
+
+@hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="calibrate")
+def main(cfg: DictConfig) -> float:
+    try:
+        return calibrate(cfg).temperature
+    except CalibrationError as exc:
+        raise SystemExit(f"tvae-calibrate: {exc}") from None
+
+
+if __name__ == "__main__":
+    main()
