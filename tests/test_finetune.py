@@ -57,6 +57,17 @@ def test_refit_scaling_takes_the_new_datas_statistics(tiny_run, make_cfg):
             assert torch.equal(new.state_dict()[name], weight), name
 
 
+def test_a_calibrated_checkpoint_fine_tunes_with_the_configured_temperature(tiny_run, make_cfg,
+                                                                          tmp_path):
+    ckpt = torch.load(tiny_run["ckpt"], weights_only=True)
+    ckpt["hyper_parameters"]["config"]["latent_temperature"] = 0.5  # as tvae-calibrate writes
+    torch.save(ckpt, tmp_path / "calibrated.ckpt")
+    model = _model(make_cfg, f"model.init_from={tmp_path / 'calibrated.ckpt'}")
+    assert model.forecaster.config.latent_temperature == 1.0
+    source = load_predictor(tiny_run["ckpt"]).forecaster
+    assert _same_samples(model.forecaster, source, source.config.n_steps)
+
+
 def test_an_mlflow_run_id_resolves_to_its_best_checkpoint(tiny_run, make_cfg):
     uri = f"sqlite:///{tiny_run['root']}/mlruns/mlflow.db"
     _, run_id = resolve_model(str(tiny_run["ckpt"]), uri)

@@ -31,6 +31,9 @@ log = logging.getLogger(__name__)
 LOC_TOLERANCE = 3.0
 SCALE_TOLERANCE = 5.0
 SCALING = ("loc", "scale")
+# prediction settings, not the network: a calibrated checkpoint's latent temperature is not
+# carried over (the fine-tuned model takes its configured one and is calibrated anew)
+NOT_COMPARED = ("latent_temperature",)
 
 
 @dataclass(frozen=True)
@@ -89,7 +92,7 @@ class Pretrained:
 
 def _field_differences(source: Mapping[str, Any], target: Mapping[str, Any]) -> list[str]:
     """'field: checkpoint value vs new value' for every config field but the scaling."""
-    fields = sorted((set(source) | set(target)) - set(SCALING))
+    fields = sorted((set(source) | set(target)) - set(SCALING) - set(NOT_COMPARED))
     return [f"{k}: {source.get(k)} (checkpoint) vs {target.get(k)}" for k in fields
             if source.get(k) != target.get(k)]
 
