@@ -64,7 +64,8 @@ def test_fitted_temperature_makes_validation_coverage_nominal(tiny_run, val_flig
     ckpt = _variant(tiny_run["ckpt"], tmp_path / "in.ckpt", tau=start, log_noise=SHARP_LOG_NOISE)
     original = ckpt.read_bytes()
     out = tmp_path / "out.ckpt"
-    result = calibrate_checkpoint(ckpt, out, val_flights, GIVEN, n_samples=30, seed=0)
+    result = calibrate_checkpoint(ckpt, out, val_flights, GIVEN, n_samples=30, seed=0,
+                                  repeats=1)
     # over- or under-dispersed at the start: both moved to nominal
     assert (result.before > NOMINAL + 0.03) if start == OVER else (result.before < NOMINAL - 0.2)
     assert abs(result.after - NOMINAL) < TOLERANCE
@@ -84,11 +85,15 @@ def test_fitted_temperature_makes_validation_coverage_nominal(tiny_run, val_flig
 
 
 def test_both_starts_find_the_same_temperature(tiny_run, val_flights, tmp_path):
-    taus = [calibrate_checkpoint(_variant(tiny_run["ckpt"], tmp_path / f"{t}.ckpt", tau=t,
-                                          log_noise=SHARP_LOG_NOISE), None, val_flights,
-                                 GIVEN).temperature for t in (OVER, UNDER)]
-    assert taus[0] == pytest.approx(taus[1], rel=0.01)
-    assert not list(tmp_path.glob("*.calibrated.ckpt"))  # out=None writes nothing
+    results = [calibrate_checkpoint(_variant(tiny_run["ckpt"], tmp_path / f"{t}.ckpt", tau=t,
+                                             log_noise=SHARP_LOG_NOISE), tmp_path / f"{t}.out",
+                                    val_flights, GIVEN, repeats=2) for t in (OVER, UNDER)]
+    assert results[0].temperature == pytest.approx(results[1].temperature, rel=0.01)
+    # repeats=2 pools two seeds' draws (as many points each): the mean of their coverages
+    out = tmp_path / f"{OVER}.out"
+    pooled = (_coverage(out, val_flights, 0) + _coverage(out, val_flights, 100_003)) / 2
+    assert results[0].after == pytest.approx(pooled)
+    assert abs(results[0].after - NOMINAL) < TOLERANCE
 
 
 def test_cli_writes_beside_the_input_and_prints_before_after(tiny_run, make_cfg, tmp_path,
@@ -118,6 +123,8 @@ def test_errors_name_the_problem(tiny_run, val_flights, tmp_path):
         calibrate_checkpoint(other, None, val_flights)
     with pytest.raises(CalibrationError, match="needs validation flights"):
         calibrate_checkpoint(tiny_run["ckpt"], None, [])
+    with pytest.raises(CalibrationError, match="repeats must be at least 1"):
+        calibrate_checkpoint(tiny_run["ckpt"], None, val_flights, repeats=0)
     with pytest.raises(CalibrationError, match="no validation flight has more than"):
         calibrate_checkpoint(tiny_run["ckpt"], None, val_flights, given=(500,))
     # a huge sensor noise covers everything whatever the latent spread
@@ -137,8 +144,9 @@ def test_training_stores_the_temperature_in_the_best_checkpoint(make_cfg, tmp_pa
 
     import tvae.calibration as cal
 
-    def fake_fit(config, state, flights, given, n_samples, seed):
+    def fake_fit(config, state, flights, given, n_samples, seed, repeats):
         assert len(flights) == 4 and list(given) == list(GIVEN) and n_samples == 30
+        assert (seed, repeats) == (0, 8)
         return Calibration(0.5, config["latent_temperature"], 0.8, 0.68, tuple(given), 4, 900)
 
     monkeypatch.setattr(cal, "fit_temperature", fake_fit)

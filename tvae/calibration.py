@@ -5,9 +5,13 @@ per-axis ±1σ coverage of the *measurement* predictive distribution — future 
 mean ± the square root of the diagonal of `measurement_cov` (sample covariance + learned sensor
 noise), exactly what `tvae.metrics.coverage` and `tvae-eval` report — is nominal (68.27 %) on
 the validation flights, pooled over several numbers of given observations. The samples use
-fixed seeds (common random numbers), so coverage is a monotone step function of τ, found by
-bracketing and bisection in log τ. A calibrated checkpoint is the same checkpoint with that one
-number of its config changed.
+fixed seeds (common random numbers), so coverage is a step function of τ, increasing over the
+useful range (not always far outside it: a very wide latent spread can decode to trajectories
+whose sample mean moves away); a bracket around nominal is found by doubling or halving τ, then
+bisected in log τ. A seeded batch gives every flight the same draws, so one seed's 30 draws
+shift the coverage of all flights together (by ~2 points on the MPI flights): the coverage is
+pooled over `repeats` seeds, aiming at its expectation over draws. A calibrated checkpoint is
+the same checkpoint with that one number of its config changed.
 
     tvae-calibrate ckpt=outputs/train/<run>/checkpoints/best.ckpt [out=<path>] [data=real ...]
     tvae-train ... calibration.enabled=true      # fit τ after training, before the test
@@ -90,9 +94,13 @@ class _Coverage:
     """Validation coverage as a function of τ, with the same draws for every τ."""
 
     def __init__(self, config: dict[str, Any], state: dict[str, Any], flights: Flights,
-                 given: Sequence[int], n_samples: int, seed: int) -> None:
+                 given: Sequence[int], n_samples: int, seed: int, repeats: int) -> None:
         self.config, self.state = config, state
-        self.n_samples, self.seed = int(n_samples), int(seed)
+        self.n_samples, self.repeats = int(n_samples), int(repeats)
+        if self.repeats < 1:
+            raise CalibrationError(f"calibration.repeats must be at least 1, got {repeats}")
+        # seeds far apart: forecast_usable seeds its batches of 64 flights seed, seed + 64, ...
+        self.seeds = [int(seed) + 100_003 * r for r in range(self.repeats)]
         probe = self.predictor(float(config[KEY]))
         usable = metrics.usable_lengths(flights, probe.horizon)
         longest = max(usable, default=0)
@@ -118,21 +126,21 @@ class _Coverage:
         if tau not in self.seen:
             p = self.predictor(tau)
             scores = metrics.concat([
-                metrics.forecast_flights(p, self.flights, n, self.n_samples, self.seed)
-                for n in self.given])
-            self.n_points = len(scores.error)
+                metrics.forecast_flights(p, self.flights, n, self.n_samples, s)
+                for n in self.given for s in self.seeds])
+            self.n_points = len(scores.error) // self.repeats
             self.seen[tau] = metrics.coverage(scores)["axis_1sigma"]
         return self.seen[tau]
 
 
 def fit_temperature(config: dict[str, Any], state: dict[str, Any], flights: Flights,
                     given: Sequence[int] = (10, 30, 50), n_samples: int = 30,
-                    seed: int = 0) -> Calibration:
+                    seed: int = 0, repeats: int = 8) -> Calibration:
     """The τ whose per-axis ±1σ validation coverage is closest to nominal (CalibrationError if
     no τ in [TAU_MIN, TAU_MAX] reaches it: the message gives the range reached)."""
     if not flights:
         raise CalibrationError("calibration needs validation flights, and there are none")
-    cover = _Coverage(config, state, flights, given, n_samples, seed)
+    cover = _Coverage(config, state, flights, given, n_samples, seed, repeats)
     tau0 = float(config[KEY])
     before = cover(tau0)
     # bracket nominal between lo (under) and hi (at or over), doubling / halving from tau0
@@ -176,12 +184,12 @@ def _unreachable(cover: _Coverage, side: str) -> CalibrationError:
 
 def calibrate_checkpoint(ckpt_path: str | Path, out: str | Path | None, flights: Flights,
                          given: Sequence[int] = (10, 30, 50), n_samples: int = 30,
-                         seed: int = 0) -> Calibration:
+                         seed: int = 0, repeats: int = 8) -> Calibration:
     """Fit τ on `flights` for the TVAE checkpoint at `ckpt_path` and write the checkpoint with
     it to `out` (atomically; None: write nothing)."""
     ckpt = read_checkpoint(ckpt_path)
     config, state = _tvae_parts(ckpt, str(ckpt_path))
-    result = fit_temperature(config, state, flights, given, n_samples, seed)
+    result = fit_temperature(config, state, flights, given, n_samples, seed, repeats)
     if out is not None:
         ckpt["hyper_parameters"]["config"] = {**config, KEY: result.temperature}
         save_atomically(ckpt, out)
@@ -222,7 +230,8 @@ def calibrate(cfg: DictConfig) -> Calibration:
     settings = cfg.calibration
     result = calibrate_checkpoint(ckpt, out, _validation_flights(cfg, config),
                                   list(settings.given),
-                                  int(settings.n_samples), int(settings.seed))
+                                  int(settings.n_samples), int(settings.seed),
+                                  int(settings.repeats))
     print(result.describe())
     print(f"written: {out}")
     return result

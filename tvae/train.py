@@ -150,7 +150,8 @@ def _calibrate(cfg: DictConfig, trainer: L.Trainer, model: ForecastModule, datam
     if rank_zero_only.rank == 0:  # one writer; under DDP the others wait for the file
         result = calibrate_checkpoint(
             best, best, [(f.times, f.positions) for f in datamodule.val_flights],
-            list(settings.given), int(settings.n_samples), int(settings.seed))
+            list(settings.given), int(settings.n_samples), int(settings.seed),
+            int(settings.repeats))
         log.info("calibration: %s", result.describe())
         out = result.metrics()
         if record.logger is not None:

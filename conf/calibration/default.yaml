@@ -6,4 +6,5 @@
 enabled: false            # tvae-train: calibrate TVAE models (other kinds are left as they are)
 given: [10, 30, 50]       # those the validation flights are long enough for
 n_samples: ${n_samples}   # as evaluation draws: the sample covariance's own noise is part of it
-seed: 0                   # common random numbers for every τ tried
+seed: 0                   # common random numbers for every τ tried ...
+repeats: 8                # ... pooled over this many seeds (a seeded batch shares its draws)
