@@ -1,6 +1,7 @@
 # `tvae-calibrate ckpt=<checkpoint path> [out=<path>]`: fit a TVAE's latent temperature on the
 # validation flights of `data` (give the data it was trained on, e.g. data=real) and write the
 # checkpoint with it (default out: <ckpt stem>.calibrated.ckpt beside the input).
+# temperature=<τ>: no fit, write τ as given (1.0: the model as trained), with both coverages.
 defaults:
   - data: sim
   - paths: default
@@ -12,3 +13,4 @@ defaults:
 task_name: calibrate
 ckpt: null
 out: null
+temperature: null          # null: fit it

@@ -44,11 +44,15 @@ def _variant(src: Path, dst: Path, tau: float | None = None, log_noise: float | 
     return dst
 
 
-@pytest.fixture(scope="module")
-def val_flights(tiny_run):
-    dm = hydra.utils.instantiate(tiny_run["cfg"].data)
+def _val_flights(cfg):
+    dm = hydra.utils.instantiate(cfg.data)
     dm.setup("fit")
     return [(f.times, f.positions) for f in dm.val_flights]
+
+
+@pytest.fixture(scope="module")
+def val_flights(tiny_run):
+    return _val_flights(tiny_run["cfg"])
 
 
 def _coverage(ckpt: Path, flights, seed: int = 0) -> float:
@@ -107,6 +111,18 @@ def test_cli_writes_beside_the_input_and_prints_before_after(tiny_run, make_cfg,
     written = tmp_path / "best.calibrated.ckpt"
     assert load_predictor(written).config.latent_temperature == result.temperature
     assert read_checkpoint(ckpt)["hyper_parameters"]["config"]["latent_temperature"] == OVER
+
+
+def test_cli_sets_a_temperature_by_hand(tiny_run, make_cfg, tmp_path):
+    ckpt = _variant(tiny_run["ckpt"], tmp_path / "best.ckpt", tau=OVER,
+                    log_noise=SHARP_LOG_NOISE)
+    out = tmp_path / "t1.ckpt"
+    cfg = make_cfg(f"ckpt={ckpt}", f"out={out}", "temperature=1.0", "data.n_train=40",
+                   "data.n_test=8", "calibration.repeats=1", config_name="calibrate")
+    result = calibrate(cfg)
+    assert (result.initial_temperature, result.temperature) == (OVER, 1.0)
+    assert load_predictor(out).config.latent_temperature == 1.0
+    assert result.before > result.after == pytest.approx(_coverage(out, _val_flights(cfg)))
 
 
 def test_cli_refuses_data_on_another_grid(tiny_run, make_cfg, tmp_path):

@@ -182,14 +182,34 @@ def _unreachable(cover: _Coverage, side: str) -> CalibrationError:
         f"{min(seen):.1%} to {max(seen):.1%} (given {list(cover.given)}); {why}")
 
 
+def set_temperature(config: dict[str, Any], state: dict[str, Any], flights: Flights,
+                    temperature: float, given: Sequence[int] = (10, 30, 50),
+                    n_samples: int = 30, seed: int = 0, repeats: int = 8) -> Calibration:
+    """No fit: τ set by hand, with the validation coverage before and after, measured as
+    `fit_temperature` does."""
+    if not flights:
+        raise CalibrationError("calibration needs validation flights, and there are none")
+    if not 0 < float(temperature) < float("inf"):
+        raise CalibrationError(f"temperature must be a positive number, got {temperature}")
+    cover = _Coverage(config, state, flights, given, n_samples, seed, repeats)
+    tau0 = float(config[KEY])
+    return Calibration(float(temperature), tau0, cover(tau0), cover(float(temperature)),
+                       cover.given, cover.n_flights, cover.n_points)
+
+
 def calibrate_checkpoint(ckpt_path: str | Path, out: str | Path | None, flights: Flights,
                          given: Sequence[int] = (10, 30, 50), n_samples: int = 30,
-                         seed: int = 0, repeats: int = 8) -> Calibration:
-    """Fit τ on `flights` for the TVAE checkpoint at `ckpt_path` and write the checkpoint with
-    it to `out` (atomically; None: write nothing)."""
+                         seed: int = 0, repeats: int = 8,
+                         temperature: float | None = None) -> Calibration:
+    """Fit τ on `flights` for the TVAE checkpoint at `ckpt_path` (or take `temperature` as it
+    is) and write the checkpoint with it to `out` (atomically; None: write nothing)."""
     ckpt = read_checkpoint(ckpt_path)
     config, state = _tvae_parts(ckpt, str(ckpt_path))
-    result = fit_temperature(config, state, flights, given, n_samples, seed, repeats)
+    if temperature is None:
+        result = fit_temperature(config, state, flights, given, n_samples, seed, repeats)
+    else:
+        result = set_temperature(config, state, flights, temperature, given, n_samples, seed,
+                                 repeats)
     if out is not None:
         ckpt["hyper_parameters"]["config"] = {**config, KEY: result.temperature}
         save_atomically(ckpt, out)
@@ -220,8 +240,9 @@ def _validation_flights(cfg: DictConfig,
 
 
 def calibrate(cfg: DictConfig) -> Calibration:
-    """`tvae-calibrate`: fit τ for cfg.ckpt on cfg.data's validation flights and write the
-    calibrated checkpoint to cfg.out (default: <ckpt stem>.calibrated.ckpt beside it)."""
+    """`tvae-calibrate`: fit τ for cfg.ckpt on cfg.data's validation flights (or take
+    cfg.temperature) and write the checkpoint with it to cfg.out (default: <ckpt
+    stem>.calibrated.ckpt beside it)."""
     if not cfg.get("ckpt"):
         raise ValueError("give the checkpoint to calibrate: ckpt=<checkpoint path>")
     ckpt = Path(cfg.ckpt)
@@ -231,7 +252,7 @@ def calibrate(cfg: DictConfig) -> Calibration:
     result = calibrate_checkpoint(ckpt, out, _validation_flights(cfg, config),
                                   list(settings.given),
                                   int(settings.n_samples), int(settings.seed),
-                                  int(settings.repeats))
+                                  int(settings.repeats), cfg.get("temperature"))
     print(result.describe())
     print(f"written: {out}")
     return result
