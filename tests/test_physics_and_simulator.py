@@ -105,14 +105,18 @@ def test_strided_integration_matches_step_by_step():
     vel = rng.normal([-1.4, 4.5, 2.3], 1.0, (20, 3))
     ref = phys.integrate(pos, vel, 216, 1 / 180)
     assert (ref[:, :, 2].min(1) < 0.01).all()  # every flight reached the table
-    for stride, tol in ((4, 1e-5), (8, 1e-4)):
+    for stride, tol in ((4, 1e-6), (8, 1e-5), (14, 5e-5)):  # 14: the default 0.08 s at 180 Hz
         np.testing.assert_allclose(phys.integrate(pos, vel, 216, 1 / 180, stride), ref, atol=tol)
+    ref_100 = phys.integrate(pos, vel, 120, 1 / 100)  # 100 Hz: the default stride is 8
+    np.testing.assert_allclose(phys.integrate(pos, vel, 120, 1 / 100, 8), ref_100, atol=5e-5)
     with pytest.raises(ValueError, match="stride"):
         phys.integrate(pos, vel, 10, 0.01, stride=0)
 
 
 # Computed with the spin-free code before spin and domain randomisation were added: the paper's
-# simulation (and the physics baseline's strided integration) must stay what it was, bit for bit.
+# simulation must stay what it was, bit for bit. STRIDED_SEED_0: the physics baseline's strided
+# integration since its interpolant became quintic Hermite (closer to step by step than the
+# cubic one was; see test_strided_integration_matches_step_by_step).
 PAPER_FLIGHTS_SEED_11 = {
     (0, 0): [-0.002107022274588203, 1.3516070036705081, 0.30757123519693186],
     (1, 100): [-0.6693279604962847, 2.1183091138575914, 0.07382310994656772],
@@ -120,8 +124,8 @@ PAPER_FLIGHTS_SEED_11 = {
     (3, 215): [-3.1756471996544025, 5.3456459242125645, -0.8728473902432163],
 }
 STRIDED_SEED_0 = {
-    (3, 77): [-1.9334849632008568, 1.019890720708228, 0.5695006568264158],
-    (7, 200): [-0.838263159335801, 2.5152232210547028, -0.9687145220075715],
+    (3, 77): [-1.9334848905293374, 1.0198906289080458, 0.5695006615359722],
+    (7, 200): [-0.8382631600818813, 2.515223221937471, -0.9687144910166676],
 }
 
 
@@ -264,7 +268,7 @@ def test_strided_integration_with_spin_matches_step_by_step():
     ref = phys.integrate(pos, vel, 216, 1 / 180, spin=spin)
     assert not np.allclose(ref, phys.integrate(pos, vel, 216, 1 / 180), atol=0.05)
     np.testing.assert_allclose(phys.integrate(pos, vel, 216, 1 / 180, 8, spin=spin), ref,
-                               atol=2e-4)
+                               atol=2e-5)
 
 
 def test_integrate_flights_gives_each_flight_its_own_physics_and_time_step():

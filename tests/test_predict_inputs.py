@@ -81,6 +81,18 @@ def test_float32_epoch_seconds_say_why_they_fail(predictor, flight):
     predictor.predict(small, obs[:20], times[20:25])
 
 
+def test_epoch_second_queries_are_checked_to_the_grid_not_to_a_second(predictor, flight):
+    """float64 epoch seconds (~1.7e9 s) resolve ~0.2 µs: the window check must stay that
+    tight (a tolerance relative to t0 would let a time 1.7 s past the horizon through)."""
+    times, obs = flight
+    t = 1.7e9 + times[:20]
+    end = t[0] + predictor.horizon
+    f = predictor.predict(t, obs[:20], [end - predictor.dt, end], seed=0)
+    assert f.mean.shape == (2, 3)
+    with pytest.raises(ValueError, match="past the horizon"):
+        predictor.predict(t, obs[:20], [end + 0.1 * predictor.dt])
+
+
 @pytest.mark.parametrize("kind", ["tvae", "lstm", "physics"])
 def test_a_trajectorys_samples_depend_on_the_seed_and_itself_only(predictor, flight, kind):
     p = predictor if kind == "tvae" else Predictor(

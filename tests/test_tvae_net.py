@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -134,7 +135,7 @@ def test_sampler_equals_the_networks_own_functions(sizes):
 def test_decoding_some_steps_equals_those_rows_of_the_full_grid(steps):
     net = _net().eval()
     b = _batch()
-    eps, steps = torch.randn(3, 5, 4), torch.tensor(steps)
+    eps, steps = torch.randn(3, 5, 4), np.array(steps)
     sampler = net.sampler()
     with torch.no_grad():
         full = sampler.sample_steps(b["inputs"], b["input_mask"], eps)  # (S, B, T, D)
@@ -179,9 +180,9 @@ def test_latent_log_variance_is_capped_when_sampling():
         net.enc_logvar.bias.fill_(1e4)  # an absurd input would drive it there
         sampler = net.sampler()
         b = _batch()
-        _, logvar, _ = sampler.summarise(sampler.preactivations(b["inputs"][:1],
-                                                                torch.ones(1, 12, dtype=bool)))
-    assert (logvar == LOGVAR_MAX).all()
+        _, log_std, _ = sampler.summarise(sampler.preactivations(b["inputs"][:1],
+                                                                 torch.ones(1, 12, dtype=bool)))
+    assert (log_std == LOGVAR_MAX / 2).all()  # σ_z = e^10
 
 
 def test_latent_temperature_scales_the_latent_spread_only():

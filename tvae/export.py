@@ -109,14 +109,14 @@ class OnnxForecaster:
         return self
 
     def sample_steps(self, values: torch.Tensor, mask: torch.Tensor, eps: torch.Tensor,
-                     steps: torch.Tensor | None = None,
+                     steps: np.ndarray | None = None,
                      span: tuple[int, int] | None = None) -> torch.Tensor:
         """As `TrajectoryVAE.sample_steps` (the graph decodes every step; span is unused)."""
         feeds = {"values": np.ascontiguousarray(values.numpy(), dtype=np.float32),
                  "mask": mask.numpy().astype(np.float32),
                  "eps": np.ascontiguousarray(eps.numpy(), dtype=np.float32)}
         out = torch.from_numpy(self.session.run(["samples"], feeds)[0])  # (S, B, T, D)
-        return out if steps is None else out.index_select(2, steps)
+        return out if steps is None else out[:, :, torch.from_numpy(steps)]
 
 
 def main(argv: list[str] | None = None) -> None:

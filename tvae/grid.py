@@ -31,12 +31,14 @@ def to_grid(
     idx = grid_index(times, t_start, dt)
     keep = (idx >= 0) & (idx < n_steps) & np.isfinite(values).all(axis=1)
     idx, values = idx[keep], values[keep]
-    counts = np.bincount(idx, minlength=n_steps)
     sums = np.zeros((n_steps, dim))
-    if len(idx) and np.all(np.diff(idx) > 0):  # the common case: one observation per step
+    if len(idx) and (idx[1:] > idx[:-1]).all():  # the common case: one observation per step
+        mask = np.zeros(n_steps, dtype=bool)
+        mask[idx] = True
         sums[idx] = values
-    else:
-        np.add.at(sums, idx, values)
+        return sums, mask
+    counts = np.bincount(idx, minlength=n_steps)
+    np.add.at(sums, idx, values)
     mask = counts > 0
     sums[mask] /= counts[mask, None]
     return sums, mask

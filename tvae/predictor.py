@@ -139,12 +139,12 @@ class Predictor:
         with torch.inference_mode():
             sampler = self.sampler()
             grid = self._sample(sampler, torch.from_numpy(values).to(self.device, torch.float32),
-                                torch.from_numpy(mask).to(self.device),
-                                torch.from_numpy(steps).to(self.device), n_samples, seed, span,
-                                pre)
-            if not bool(torch.isfinite(grid.sum())):  # one reduction: NaN/inf propagate
-                raise ValueError("the model's prediction is not finite for this input (are the "
-                                 "observations far outside what it was trained on?)")
+                                torch.from_numpy(mask).to(self.device), steps, n_samples, seed,
+                                span, pre)
+        grid = grid.cpu().numpy()
+        if not np.isfinite(grid.sum()):  # one reduction: NaN/inf propagate
+            raise ValueError("the model's prediction is not finite for this input (are the "
+                             "observations far outside what it was trained on?)")
         noise = self.forecaster.noise_var.detach().cpu().numpy() if sampler is None else \
             sampler.noise_var
         return [Forecast(q.pred_times, _interpolate(grid[:, b], steps, q), noise)
@@ -156,7 +156,7 @@ class Predictor:
         return f.sampler(self.dtype) if hasattr(f, "sampler") else None
 
     def _sample(self, sampler: Any, values: torch.Tensor, mask: torch.Tensor,
-                steps: torch.Tensor, n_samples: int, seed: int | None,
+                steps: np.ndarray, n_samples: int, seed: int | None,
                 span: tuple[int, int] | None = None,
                 pre: torch.Tensor | None = None) -> torch.Tensor:
         """(B, T, D) metres + (B, T) mask → samples (S, B, R, D) metres at grid `steps` (R,).
@@ -174,7 +174,7 @@ class Predictor:
                 return sampler.sample_latents(sampler.summarise(pre), eps, steps)
             return sampler.sample_steps(values, mask, eps, steps, span)
         return self.forecaster.sample(values, mask, n_samples, None if seed is None else gen
-                                      ).index_select(2, steps)
+                                      )[:, :, torch.from_numpy(steps).to(self.device)]
 
     def check_samples(self, n_samples: Any, batch: int) -> int:
         n = check_count("n_samples", n_samples, minimum=2)
@@ -186,17 +186,15 @@ class Predictor:
         return n
 
 
-def _interpolate(grid: torch.Tensor, steps: np.ndarray, q: GridQuery) -> np.ndarray:
+def _interpolate(grid: np.ndarray, steps: np.ndarray, q: GridQuery) -> np.ndarray:
     """(S, R, D) samples at grid `steps` → (S, K, D) float32 at the query's times."""
-    if not q.frac.any() and np.array_equal(steps, q.step):
-        return grid.cpu().numpy()  # the asked times are exactly the decoded steps
-    j0 = torch.from_numpy(np.searchsorted(steps, q.step))
-    out = grid.index_select(1, j0.to(grid.device))
-    if q.frac.any():
-        j1 = torch.from_numpy(np.searchsorted(steps, np.where(q.frac > 0, q.step + 1, q.step)))
-        w = torch.from_numpy(q.frac).to(grid)[None, :, None]
-        out = out + w * (grid.index_select(1, j1.to(grid.device)) - out)
-    return out.cpu().numpy()
+    if not q.frac.any():
+        if np.array_equal(steps, q.step):
+            return grid  # the asked times are exactly the decoded steps
+        return grid[:, np.searchsorted(steps, q.step)]
+    before = grid[:, np.searchsorted(steps, q.step)]
+    after = grid[:, np.searchsorted(steps, np.where(q.frac > 0, q.step + 1, q.step))]
+    return before + q.frac.astype(np.float32)[None, :, None] * (after - before)
 
 
 _COMPUTE_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}

@@ -62,8 +62,8 @@ class QueryChecker:
         pos = (q - t0) / self.dt  # within [-tiny, T - 1 + tiny] after the window check
         on_step = np.rint(pos)  # t0 + k·dt computed in floats lands a hair off step k: snap
         pos = np.where(np.abs(pos - on_step) < 1e-6, on_step, pos)  # (weights < 1e-6 ignored)
-        step = np.minimum(np.maximum(np.floor(pos), 0.0), self.n_steps - 1).astype(np.int64)
-        frac = np.where(step < self.n_steps - 1, np.maximum(pos - step, 0.0), 0.0)  # [0, 1)
+        step = np.floor(pos).clip(0, self.n_steps - 1).astype(np.int64)
+        frac = np.where(step < self.n_steps - 1, (pos - step).clip(0.0, None), 0.0)  # [0, 1)
         return q, step, frac
 
     def observations(
@@ -79,10 +79,8 @@ class QueryChecker:
                 f"{where}obs must have shape (N, D) = ({len(t)}, {self.dim}) to match times and "
                 f"the model's D = {self.dim}, got {y.shape}"
             )
-        if not np.isfinite(t).all():
+        if not _all_finite(t):
             raise ValueError(f"{where}times must be finite (NaN/inf found)")
-        if np.isinf(y).any():
-            raise ValueError(f"{where}obs contains inf; mark missing observations with NaN")
         self.check_plausible(y, where)
         if len(t) > 1 and not (t[1:] >= t[:-1]).all():
             raise ValueError(f"{where}times must be increasing (sorted; repeated time stamps "
@@ -106,9 +104,12 @@ class QueryChecker:
         return t0, t, y
 
     def check_plausible(self, y: np.ndarray, where: str) -> None:
-        """Observations (N, D) beyond MAX_SIGMAS training stds are an error naming the row."""
-        far = np.abs(y - self.loc) > self.bound  # NaN rows compare False
+        """inf in observations (N, D), or values beyond MAX_SIGMAS training stds, are an error
+        naming the row (NaN rows are missing observations)."""
+        far = np.abs(y - self.loc) > self.bound  # NaN compares False, inf True
         if far.any():
+            if np.isinf(y).any():
+                raise ValueError(f"{where}obs contains inf; mark missing observations with NaN")
             row = int(np.flatnonzero(far.any(1))[0])
             raise ValueError(
                 f"{where}obs[{row}] = {y[row].tolist()} is absurd for this model: beyond "
@@ -121,12 +122,14 @@ class QueryChecker:
         q = self.as_float_array(pred_times, "pred_times", where)
         if q.ndim != 1 or len(q) == 0:
             raise ValueError(f"{where}pred_times must be a non-empty 1-D array, got {q.shape}")
-        if not np.isfinite(q).all():
+        if not _all_finite(q):
             raise ValueError(f"{where}pred_times must be finite")
-        eps = 1e-9 * max(1.0, abs(t0))
-        if q.min() < t0 - eps or q.max() > t0 + self.horizon + eps:
+        # tolerance: float rounding of t0 + k·dt (a few ulps of t0), far below a grid step
+        eps = 1e-6 * self.dt + 8 * float(np.spacing(abs(t0)))
+        lo, hi = q.min(), q.max()
+        if lo < t0 - eps or hi > t0 + self.horizon + eps:
             raise ValueError(
-                f"{where}pred_times [{q.min():.4f}, {q.max():.4f}] s fall outside the model's "
+                f"{where}pred_times [{lo:.4f}, {hi:.4f}] s fall outside the model's "
                 f"window [{t0:.4f}, {t0 + self.horizon:.4f}] s: before the trajectory start or "
                 f"past the horizon of {self.horizon:.4f} s"
             )
@@ -147,6 +150,11 @@ class QueryChecker:
                     f"relative to the flight's start)"
                 )
         return as_float_array(arr, name, where)
+
+
+def _all_finite(x: np.ndarray) -> bool:
+    """All entries finite: one sum (NaN/inf propagate) unless it overflows, then per entry."""
+    return bool(np.isfinite(x.sum())) or bool(np.isfinite(x).all())
 
 
 def as_float_array(value: Any, name: str, where: str = "") -> np.ndarray:

@@ -15,7 +15,8 @@ config:                   # tvae.physics.forecaster.PhysicsConfig
   degree: 2
   prior_var: 100.0
   noise_std: 0.01         # m
-  integration_stride: 8   # RK4 steps of 8 grid steps, Hermite in between (1 = step by step)
+  integration_stride: 0   # grid steps per RK4 step, Hermite in between (1 = step by step;
+                          # 0 = those nearest 0.08 s: ~2e-5 m from step by step)
   window: recent          # fit the most recent given observations (physics_paper: the first)
   state_at: middle        # draw the state at the fit window's middle (physics_paper: its start)
 optimizer: null

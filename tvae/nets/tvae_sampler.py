@@ -48,29 +48,42 @@ class TVAESampler:
     def __init__(self, net: TrajectoryVAE, dtype: torch.dtype = torch.float32) -> None:
         self.n_steps, self.dim, self.latent_dim = net.n_steps, net.dim, net.latent_dim
         self.dtype = dtype
+        d, loc, scale = net.dim, net.scaler.loc.detach(), net.scaler.scale.detach()
         enc, past = _dense(net.encoder), None if net.past_net is None else _dense(net.past_net)
         first = [enc[0]] if past is None else [enc[0], past[0]]
-        self.w_in = torch.cat([m.weight.detach() for m in first]).t().contiguous()  # (T(D+1), H)
+        # the standardisation folded into the first layers: W [(x - loc)/scale·m, m] =
+        # (W_x / scale) (x·m) + (W_m - W_x·loc/scale) m, so the input is raw metres and mask
+        w = torch.cat([m.weight.detach() for m in first]).t()  # (T·(D+1), H)
+        w = w.unflatten(0, (net.n_steps, d + 1))  # (T, D+1, H)
+        w_x = w[:, :d] / scale[:, None]
+        w_m = w[:, d:] - (w_x * loc[:, None]).sum(1, keepdim=True)
+        self.w_in = torch.cat([w_x, w_m], 1).flatten(0, 1).contiguous()  # (T·(D+1), H)
         self.b_in = torch.cat([m.bias.detach() for m in first])  # (H,)
         self.split = enc[0].out_features  # columns of the encoder; the rest: the past branch
         self.encoder = [_in_out(m) for m in enc[1:]]
-        stats = torch.cat([net.enc_mean.weight, net.enc_logvar.weight]).detach()
-        self.stats = (stats.t().contiguous(),
-                      torch.cat([net.enc_mean.bias, net.enc_logvar.bias]).detach())
-        self.log_temperature = 2.0 * math.log(net.config.latent_temperature)  # added to logvar
+        # mean and log σ_z = ½ log-variance + log τ (the temperature, see TVAEConfig) at once
+        log_t = math.log(net.config.latent_temperature)
+        stats = torch.cat([net.enc_mean.weight, 0.5 * net.enc_logvar.weight]).detach()
+        self.stats = (stats.t().contiguous(), torch.cat(
+            [net.enc_mean.bias, 0.5 * net.enc_logvar.bias + log_t]).detach())
+        self.log_std_max = 0.5 * LOGVAR_MAX + log_t
         self.past = None if past is None else [_in_out(m) for m in past[1:]]
         self.past_in = None if net.past_in is None else _in_out(net.past_in)[0]
         self.z_in = _in_out(net.z_in)  # float32: its input is narrow, its cost small
         *hidden, out = _dense(net.head)
         self.hidden = [_in_out(m, dtype) for m in hidden]
+        # float32: the de-standardisation folded into the output layer (y·scale + loc);
+        # bfloat16 keeps standardised outputs (its rounding is relative) and scales in float32
+        w_rows, b_out = out.weight.detach(), out.bias.detach()  # (T·D, W), (T·D,)
+        self.loc, self.scale = loc.repeat(net.n_steps), scale.repeat(net.n_steps)  # (T·D,)
+        self.fold = dtype == torch.float32
+        if self.fold:
+            w_rows, b_out = w_rows * self.scale[:, None], b_out * self.scale + self.loc
         # a block of steps: float32 multiplies fastest (in, out), bfloat16 (out, in) (its
         # transpose is a view); a few scattered steps: gather whole rows of (out, in)
-        self.w_rows = out.weight.detach().to(dtype)  # (T·D, W)
-        self.w_out = self.w_rows.t().contiguous() if dtype == torch.float32 else self.w_rows.t()
-        self.b_out = out.bias.detach().to(dtype)
-        self.axis_loc, self.axis_scale = net.scaler.loc.clone(), net.scaler.scale.clone()  # (D,)
-        self.loc = self.axis_loc.repeat(net.n_steps)  # (T·D,): per output unit
-        self.scale = self.axis_scale.repeat(net.n_steps)
+        self.w_rows = w_rows.to(dtype)
+        self.w_out = self.w_rows.t().contiguous() if self.fold else self.w_rows.t()  # (W, T·D)
+        self.b_out = b_out.to(dtype)
         self._unit_consts = torch.stack([self.loc, self.scale])  # (2, T·D), gathered together
         self.noise_var = net.noise_var.detach().cpu().numpy().astype(np.float64)  # (D,)
 
@@ -89,75 +102,82 @@ class TVAESampler:
         if hi <= lo:  # nothing observed
             return self.b_in.expand(len(values), -1)
         m = mask[:, lo:hi, None].to(values.dtype)  # (B, n, 1)
-        x = (values[:, lo:hi] - self.axis_loc) / self.axis_scale * m
-        flat = torch.cat([x, m], dim=-1).flatten(1)  # (B, n·(D+1))
+        flat = torch.cat([values[:, lo:hi] * m, m], dim=-1).flatten(1)  # (B, n·(D+1))
         return torch.addmm(self.b_in, flat, self.w_in[lo * (self.dim + 1):hi * (self.dim + 1)])
 
     def step_term(self, step: int, x: torch.Tensor) -> torch.Tensor:
         """One observed grid step's term W_t [x_t, 1] (H_e + H_p,) for x (D,) in metres: the
         pre-activations are the bias plus a sum of these, which streaming updates in place."""
-        inp = torch.cat([(x - self.axis_loc) / self.axis_scale, x.new_ones(1)])
+        inp = torch.cat([x, x.new_ones(1)])
         return inp @ self.w_in[step * (self.dim + 1):(step + 1) * (self.dim + 1)]
 
     def summarise(self, pre: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Pre-activations (B, H) → latent mean (B, Z), capped log-variance (B, Z) and the
-        z-independent part of the first decoder layer (B, W).
+        """Pre-activations (B, H) → latent mean (B, Z), capped log σ_z (B, Z) (temperature
+        included) and the z-independent part of the first decoder layer (B, W).
 
         The log-variance is capped at LOGVAR_MAX (σ_z ≤ e^10, far beyond trained values) so
         that bounded input gives bounded samples: a ReLU net is piecewise linear, exp is not.
         """
         h = _layers(pre[:, :self.split].relu(), self.encoder)
         stats = torch.addmm(self.stats[1], h, self.stats[0])  # (B, 2Z)
-        mu, logvar = stats[:, :self.latent_dim], stats[:, self.latent_dim:]
+        mu, log_std = stats[:, :self.latent_dim], stats[:, self.latent_dim:]
+        log_std = log_std.clamp(max=self.log_std_max)
         if self.past is None:  # TVAE CI: the decoder does not see the past
-            return mu, logvar.clamp(max=LOGVAR_MAX), self.z_in[1][None]
+            return mu, log_std, self.z_in[1][None]
         hp = _layers(pre[:, self.split:].relu(), self.past)
-        return mu, logvar.clamp(max=LOGVAR_MAX), torch.addmm(self.z_in[1], hp, self.past_in)
+        return mu, log_std, torch.addmm(self.z_in[1], hp, self.past_in)
 
     # --- the decoder side: once per sample ----------------------------------------------------
     def decode(self, z: torch.Tensor, first: torch.Tensor,
-               steps: torch.Tensor | None = None) -> torch.Tensor:
+               steps: np.ndarray | None = None) -> torch.Tensor:
         """z (S, B, Z) + the first layer's z-independent part (B, W) → (S, B, R, D) metres at
         the sorted distinct grid `steps` (R,) (all T when None).
 
         Only the output units of those steps are computed: a contiguous slice when the steps
         are dense (the few extra ones are dropped), a gather when they are few and scattered.
         """
-        h = (z @ self.z_in[0]).add_(first).relu_()  # (S, B, W)
-        h = _layers(h.to(self.dtype), self.hidden)
+        if len(first) == 1:  # one trajectory: the bias add fused into the product
+            h = torch.addmm(first, z.flatten(0, 1), self.z_in[0]).view(*z.shape[:2], -1)
+        else:
+            h = (z @ self.z_in[0]).add_(first)  # (S, B, W)
+        h = h.relu_()
+        if self.hidden:
+            h = _layers(h.to(self.dtype), self.hidden)
         if steps is None:
             return self._out(h, slice(None), self.n_steps)
-        lo, hi = int(steps[0]), int(steps[-1]) + 1
-        if 2 * len(steps) > hi - lo:  # dense
+        lo, hi, n = int(steps[0]), int(steps[-1]) + 1, len(steps)
+        if 2 * n > hi - lo:  # dense
             y = self._out(h, slice(lo * self.dim, hi * self.dim), hi - lo)
-            return y if len(steps) == hi - lo else y.index_select(-2, steps - lo)
-        units = (steps[:, None] * self.dim + torch.arange(self.dim, device=steps.device))
-        return self._out(h, units.flatten(), len(steps))
+            return y if n == hi - lo else y[:, :, torch.from_numpy(steps - lo).to(y.device)]
+        units = (steps[:, None] * self.dim + np.arange(self.dim)).ravel()
+        return self._out(h, torch.from_numpy(units).to(h.device), n)
 
     def _out(self, h: torch.Tensor, units: slice | torch.Tensor, n: int) -> torch.Tensor:
         """Output units (S, B, W) → (S, B, n, D) float32 metres."""
-        if isinstance(units, slice):
-            w, b, loc, scale = self.w_out[:, units], self.b_out[units], self.loc[units], \
-                self.scale[units]
-        else:
-            w, b = self.w_rows.index_select(0, units).t(), self.b_out.index_select(0, units)
-            loc, scale = self._unit_consts.index_select(1, units)
-        y = torch.addmm(b, h.flatten(0, 1), w)  # (S·B, n·D)
-        return torch.addcmul(loc, y, scale).view(*h.shape[:2], n, self.dim)  # float32 metres
+        if isinstance(units, slice):  # a block of steps: the dtype's fast product
+            y = torch.addmm(self.b_out[units], h.flatten(0, 1).to(self.dtype),
+                            self.w_out[:, units])
+            if not self.fold:
+                y = torch.addcmul(self.loc[units], y, self.scale[units])
+        else:  # a few scattered steps: a small float32 product (bfloat16 gains nothing there)
+            y = torch.addmm(self.b_out.index_select(0, units).float(), h.flatten(0, 1).float(),
+                            self.w_rows.index_select(0, units).float().t())
+            if not self.fold:
+                loc, scale = self._unit_consts.index_select(1, units)
+                y = torch.addcmul(loc, y, scale)
+        return y.view(*h.shape[:2], n, self.dim)  # (S·B, n·D) → (S, B, n, D)
 
     def sample_latents(self, summary: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
-                       eps: torch.Tensor, steps: torch.Tensor | None = None) -> torch.Tensor:
+                       eps: torch.Tensor, steps: np.ndarray | None = None) -> torch.Tensor:
         """Trajectories (S, B, R, D) metres for standard-normal draws eps (S, B, Z)."""
-        mu, logvar, first = summary
-        if self.log_temperature:  # τσ = exp(0.5 (logvar + 2 log τ))
-            logvar = logvar + self.log_temperature
-        return self.decode(torch.addcmul(mu, (0.5 * logvar).exp_(), eps), first, steps)
+        mu, log_std, first = summary
+        return self.decode(torch.addcmul(mu, log_std.exp(), eps), first, steps)
 
     def sample_steps(self, values: torch.Tensor, mask: torch.Tensor, eps: torch.Tensor,
-                     steps: torch.Tensor | None = None,
+                     steps: np.ndarray | None = None,
                      span: tuple[int, int] | None = None) -> torch.Tensor:
-        """(B, T, D) metres + (B, T) bool mask + eps (S, B, Z) → (S, B, R, D) metres at
-        `steps` (see `preactivations` for `span`)."""
+        """(B, T, D) metres + (B, T) bool mask + eps (S, B, Z) → (S, B, R, D) metres at the
+        sorted distinct grid `steps` (R,) int64 (see `preactivations` for `span`)."""
         return self.sample_latents(self.summarise(self.preactivations(values, mask, span)),
                                    eps, steps)
 

@@ -163,36 +163,43 @@ def _integrate(
     lift = rows.lift(spin)
     n_nodes = -(-(n_steps - 1) // stride) + 1
     node_pos = np.empty((n, n_nodes, 3))
-    node_vel = np.empty_like(node_pos)
+    node_vel, node_acc = np.empty_like(node_pos), np.empty_like(node_pos)
     bounces = np.zeros(n, dtype=np.int64)
     if bounced is not None:
         bounces += np.broadcast_to(bounced, batch).reshape(-1)
-    contacts = []  # (node, rows, contact fraction, contact position, v before, v after)
+    lowest_table = float(rows.table_z.max())  # below it some row may have reached its table
+    # secant steps placing a contact: two suffice step by step (and keep the simulation what
+    # it always was, bit for bit); a strided step needs four for ~1e-6 m
+    refinements = 2 if stride == 1 else 4
+    contacts = []  # (node, rows, contact fraction, contact position, v and a before, after)
     for j in range(n_nodes):
-        node_pos[:, j], node_vel[:, j] = pos, vel
+        acc = _acceleration(vel, rows, lift)
+        node_pos[:, j], node_vel[:, j], node_acc[:, j] = pos, vel, acc
         if j == n_nodes - 1:
             break
-        new_pos, new_vel = _rk4(pos, vel, h, rows, lift)
-        hit = (new_pos[:, 2] < rows.table_z) & (new_vel[:, 2] < 0)
-        hit &= bounces < rows.max_bounces
-        if hit.any():
-            idx = np.flatnonzero(hit)
-            new_pos[idx], new_vel[idx], spin_out, contact = _bounce_step(
-                pos[idx], vel[idx], None if spin is None else spin[idx], _take(h, idx),
-                rows.take(idx), None if lift is None else lift[idx])
-            if spin_out is not None:
-                spin = np.zeros_like(pos) if spin is None else spin
-                spin[idx] = spin_out
-                lift = rows.lift(spin)
-            bounces[idx] += 1
-            contacts.append((j, idx, *contact))
+        new_pos, new_vel = _rk4(pos, vel, h, rows, lift, acc)
+        if new_pos[:, 2].min() < lowest_table:
+            hit = (new_pos[:, 2] < rows.table_z) & (new_vel[:, 2] < 0)
+            hit &= bounces < rows.max_bounces
+            if hit.any():
+                idx = np.flatnonzero(hit)
+                new_pos[idx], new_vel[idx], spin_out, contact = _bounce_step(
+                    pos[idx], vel[idx], new_pos[idx, 2], None if spin is None else spin[idx],
+                    _take(h, idx), rows.take(idx), None if lift is None else lift[idx],
+                    refinements)
+                if spin_out is not None:
+                    spin = np.zeros_like(pos) if spin is None else spin
+                    spin[idx] = spin_out
+                    lift = rows.lift(spin)
+                bounces[idx] += 1
+                contacts.append((j, idx, *contact))
         pos, vel = new_pos, new_vel
     if stride == 1:
         return node_pos[:, :n_steps].reshape(*batch, n_steps, 3)
-    out = _hermite_grid(node_pos, node_vel, n_steps, stride, np.reshape(h, (-1, 1, 1)))
-    for j, idx, frac, cpos, v_in, v_out in contacts:
-        _patch_contact(out, node_pos, node_vel, j, idx, frac, cpos, v_in, v_out, stride,
-                       _take(h, idx))
+    nodes = (node_pos, node_vel, node_acc)
+    out = _hermite_grid(nodes, n_steps, stride, np.reshape(h, (-1, 1, 1)))
+    for j, idx, *contact in contacts:
+        _patch_contact(out, nodes, j, idx, contact, stride, _take(h, idx))
     return out.reshape(*batch, n_steps, 3)
 
 
@@ -203,34 +210,40 @@ def _take(values: np.ndarray | float, rows: np.ndarray) -> np.ndarray | float:
 
 
 def _bounce_step(
-    pos: np.ndarray, vel: np.ndarray, spin: np.ndarray | None, h: np.ndarray, rows: _Rows,
-    lift: np.ndarray | None,
+    pos: np.ndarray, vel: np.ndarray, free_z: np.ndarray, spin: np.ndarray | None,
+    h: np.ndarray, rows: _Rows, lift: np.ndarray | None, refinements: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, tuple[np.ndarray, ...]]:
     """A step of length h (a float or (R, 1)) in which the ball reaches the table: fly to the
-    contact (found by linear interpolation of z, refined twice), bounce, fly the rest of it.
+    contact (found by linear interpolation of z between the step's start and `free_z`, its
+    end height had there been no table, then `refinements` secant steps), bounce, fly the
+    rest of it.
 
     Returns the end state, the spin after the bounce and the contact: (fraction of h,
-    position, velocity before and after the bounce)."""
+    position, velocity and acceleration before the bounce, and after it)."""
     z0 = pos[:, 2] - rows.table_z
-    z_end = _rk4(pos, vel, h, rows, lift)[0][:, 2] - rows.table_z
-    frac = z0 / (z0 - z_end)
-    for _ in range(2):  # secant steps between the step start and the current estimate
+    frac = z0 / (z0 - (free_z - rows.table_z))
+    for _ in range(refinements):  # secant steps between the step start and the estimate
         z_f = _rk4(pos, vel, frac[:, None] * h, rows, lift)[0][:, 2] - rows.table_z
         frac = np.clip(frac * z0 / np.where(z0 != z_f, z0 - z_f, 1.0), 0.0, 1.0)
     hc = frac[:, None] * h
     cpos, v_in = _rk4(pos, vel, hc, rows, lift)
     cpos[:, 2] = rows.table_z
     v_out, spin_out = rebound(v_in, spin, rows.bounce, rows.friction, rows.radius)
-    end_pos, end_vel = _rk4(cpos, v_out, h - hc, rows, rows.lift(spin_out))
-    return end_pos, end_vel, spin_out, (frac, cpos, v_in, v_out)
+    lift_out = rows.lift(spin_out)
+    end_pos, end_vel = _rk4(cpos, v_out, h - hc, rows, lift_out)
+    contact = (frac, cpos, v_in, _acceleration(v_in, rows, lift), v_out,
+               _acceleration(v_out, rows, lift_out))
+    return end_pos, end_vel, spin_out, contact
 
 
 def _rk4(
-    pos: np.ndarray, vel: np.ndarray, h: np.ndarray, rows: _Rows, lift: np.ndarray | None
+    pos: np.ndarray, vel: np.ndarray, h: np.ndarray, rows: _Rows, lift: np.ndarray | None,
+    a1: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One classical Runge-Kutta step of (ẋ, v̇) = (v, a(v)), h a float or (N, 1). The spin
-    is constant in flight, so k_m ω (`lift`) is too."""
-    a1 = _acceleration(vel, rows, lift)
+    """One classical Runge-Kutta step of (ẋ, v̇) = (v, a(v)), h a float or (N, 1); `a1`: the
+    acceleration at the start when known. The spin is constant in flight, so k_m ω (`lift`)
+    is too."""
+    a1 = _acceleration(vel, rows, lift) if a1 is None else a1
     v2 = vel + 0.5 * h * a1
     a2 = _acceleration(v2, rows, lift)
     v3 = vel + 0.5 * h * a2
@@ -252,33 +265,47 @@ def _acceleration(vel: np.ndarray, rows: _Rows, lift: np.ndarray | None) -> np.n
     return acc
 
 
-def _hermite(p0, v0, p1, v1, u, length):
-    """Cubic Hermite interpolation at u ∈ [0, 1] between states `length` seconds apart."""
-    u2, u3 = u * u, u * u * u
-    return ((2 * u3 - 3 * u2 + 1) * p0 + (u3 - 2 * u2 + u) * length * v0
-            + (-2 * u3 + 3 * u2) * p1 + (u3 - u2) * length * v1)
+def _quintic_basis(u: np.ndarray) -> np.ndarray:
+    """Quintic Hermite weights (..., 6) at u ∈ [0, 1] of (p0, L v0, L² a0, p1, L v1, L² a1)."""
+    u2 = u * u
+    u3 = u2 * u
+    u4, u5 = u3 * u, u3 * u2
+    return np.stack([1 - 10 * u3 + 15 * u4 - 6 * u5, u - 6 * u3 + 8 * u4 - 3 * u5,
+                     0.5 * (u2 - 3 * u3 + 3 * u4 - u5), 10 * u3 - 15 * u4 + 6 * u5,
+                     -4 * u3 + 7 * u4 - 3 * u5, 0.5 * (u3 - 2 * u4 + u5)], axis=-1)
 
 
-def _hermite_grid(node_pos, node_vel, n_steps, stride, h):
-    """(N, nodes, 3) states every h ((N, 1, 1) or (1, 1, 1)) → (N, n_steps, 3) positions
-    every h / stride."""
-    i = np.arange(n_steps)
-    j = np.minimum(i // stride, node_pos.shape[1] - 2)
-    u = ((i - j * stride) / stride)[None, :, None]
-    return _hermite(node_pos[:, j], node_vel[:, j], node_pos[:, j + 1], node_vel[:, j + 1], u, h)
+def _hermite(start, end, u, length):
+    """Positions (..., n, 3) at u (n,) or (..., n) ∈ [0, 1] between states (position,
+    velocity, acceleration: each (..., 3)) `length` seconds apart ((...) broadcastable to
+    (..., 1)): quintic Hermite, exact for motions of degree ≤ 5 in time, so the strided
+    integrator's error between its nodes is O(h⁶)."""
+    (p0, v0, a0), (p1, v1, a1) = start, end
+    x = np.stack([p0, length * v0, length**2 * a0, p1, length * v1, length**2 * a1], axis=-2)
+    return _quintic_basis(u) @ x  # (..., n, 6) @ (..., 6, 3)
 
 
-def _patch_contact(out, node_pos, node_vel, j, rows, frac, cpos, v_in, v_out, stride, h):
+def _hermite_grid(nodes, n_steps, stride, h):
+    """States (position, velocity, acceleration: each (N, nodes, 3)) every h ((N, 1, 1) or
+    (1, 1, 1)) → (N, n_steps, 3) positions every h / stride."""
+    start, end = [x[:, :-1] for x in nodes], [x[:, 1:] for x in nodes]
+    u = np.arange(stride) / stride
+    steps = _hermite(start, end, u, h)  # (N, nodes - 1, stride, 3)
+    out = np.concatenate([steps.reshape(len(steps), -1, 3), nodes[0][:, -1:]], axis=1)
+    return out[:, :n_steps]
+
+
+def _patch_contact(out, nodes, j, rows, contact, stride, h):
     """Re-interpolate the grid points of step j for `rows` (step length h: a float or
     (R, 1)), on each side of their bounce."""
+    frac, cpos, v_in, a_in, v_out, a_out = contact
     i = np.arange(j * stride, min((j + 1) * stride, out.shape[1]))
     s = ((i - j * stride) / stride)[None, :]  # (1, n) position in the step
     f = frac[:, None]  # (R, 1)
     before = s < f
-    u_in = np.where(before, s / np.maximum(f, 1e-12), 0.0)[..., None]
-    u_out = np.where(before, 0.0, (s - f) / np.maximum(1 - f, 1e-12))[..., None]
-    first = _hermite(node_pos[rows, j, None], node_vel[rows, j, None], cpos[:, None],
-                     v_in[:, None], u_in, (f * h)[..., None])
-    second = _hermite(cpos[:, None], v_out[:, None], node_pos[rows, j + 1, None],
-                      node_vel[rows, j + 1, None], u_out, ((1 - f) * h)[..., None])
+    u_in = np.where(before, s / np.maximum(f, 1e-12), 0.0)  # (R, n)
+    u_out = np.where(before, 0.0, (s - f) / np.maximum(1 - f, 1e-12))
+    first = _hermite([x[rows, j] for x in nodes], (cpos, v_in, a_in), u_in, f * h)
+    second = _hermite((cpos, v_out, a_out), [x[rows, j + 1] for x in nodes], u_out,
+                      (1 - f) * h)
     out[rows[:, None], i[None, :]] = np.where(before[..., None], first, second)

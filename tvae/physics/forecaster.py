@@ -20,6 +20,11 @@ from tvae.physics.ball import BallPhysics
 from tvae.physics.fit import fit_ball_physics, posterior_coefficients
 
 
+# the integrator's default step (s): ~2e-5 m from the step-by-step solution at 100 and 180 Hz
+# (RK4 with quintic Hermite interpolation between steps, see `BallPhysics.integrate`)
+INTEGRATION_STEP = 0.08
+
+
 @dataclass(frozen=True)
 class PhysicsConfig(ForecasterConfig):
     """Ball-model parameters (estimated from the training flights when `fit_parameters`) and
@@ -40,7 +45,7 @@ class PhysicsConfig(ForecasterConfig):
     degree: int = 2
     prior_var: float = 100.0
     noise_std: float = 0.01
-    integration_stride: int = 8
+    integration_stride: int = 0  # grid steps per RK4 step; 0: the nearest INTEGRATION_STEP
     window: str = "recent"
     state_at: str = "middle"
 
@@ -58,8 +63,9 @@ class PhysicsConfig(ForecasterConfig):
         if not self.prior_var > 0 or not self.noise_std > 0:
             raise ValueError(f"prior_var and noise_std must be > 0, got {self.prior_var}, "
                              f"{self.noise_std}")
-        if self.integration_stride < 1:
-            raise ValueError(f"integration_stride must be >= 1, got {self.integration_stride}")
+        if self.integration_stride < 0:
+            raise ValueError(f"integration_stride must be >= 1, or 0 for the default step of "
+                             f"{INTEGRATION_STEP} s, got {self.integration_stride}")
         if self.window not in ("recent", "first") or self.state_at not in ("middle", "start"):
             raise ValueError(f"window must be 'recent' or 'first' and state_at 'middle' or "
                              f"'start', got {self.window!r}, {self.state_at!r}")
@@ -81,8 +87,8 @@ class PhysicsForecaster(nn.Module):
     the first n observations, state at their start): the state at the window's middle has a
     several times smaller velocity variance than at its ends, and fitting the most recent
     observations lets more observations help. The integrator steps `integration_stride` grid
-    steps at a time (Hermite in between: ~3e-5 m from the step-by-step solution at stride 8
-    and 180 Hz, for an eighth of the Python loop).
+    steps at a time, by default those nearest INTEGRATION_STEP (quintic Hermite in between:
+    ~2e-5 m from the step-by-step solution, for a fourteenth of the Python loop at 180 Hz).
 
     No weights: its parameters are estimated by least squares (`fit`), not by gradients.
     """
@@ -96,7 +102,7 @@ class PhysicsForecaster(nn.Module):
         self.n_steps, self.dt = config.n_steps, config.dt
         self.n_fit, self.degree = config.n_fit, config.degree
         self.prior_var, self.noise_std = config.prior_var, config.noise_std
-        self.stride = config.integration_stride
+        self.stride = config.integration_stride or max(1, round(INTEGRATION_STEP / self.dt))
         self.window, self.state_at = config.window, config.state_at
 
     def fit(self, flights: Sequence[tuple[np.ndarray, np.ndarray]]) -> PhysicsForecaster:
