@@ -19,7 +19,6 @@ from tvae.nets.common import gaussian_nll
 from tvae.physics.ball import BallPhysics
 from tvae.physics.fit import fit_ball_physics, posterior_coefficients
 
-
 # the integrator's default step (s): ~2e-5 m from the step-by-step solution at 100 and 180 Hz
 # (RK4 with quintic Hermite interpolation between steps, see `BallPhysics.integrate`)
 INTEGRATION_STEP = 0.08
