@@ -202,3 +202,26 @@ def test_latent_temperature_scales_the_latent_spread_only():
     torch.testing.assert_close(ref, want, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="latent_temperature must be a positive"):
         dataclasses.replace(net.config, latent_temperature=0.0).validate()
+
+
+def test_bfloat16_sampler_is_the_same_model_to_its_rounding_with_or_without_packing():
+    """bfloat16 decodes with oneDNN's packed weights where it can, else with addmm: both are
+    the float32 function up to bfloat16 rounding, and equal to each other."""
+    import copy
+
+    net = _net().eval()
+    b = _batch()
+    eps, steps = torch.randn(30, 5, 4), np.arange(3, 12)
+    with torch.no_grad():
+        want = net.sampler().sample_steps(b["inputs"], b["input_mask"], eps, steps)
+        fast = net.sampler(torch.bfloat16)
+        assert (fast.packed is not None) == torch.ops.mkldnn._is_mkldnn_bf16_supported()
+        got = fast.sample_steps(b["inputs"], b["input_mask"], eps, steps)
+        plain = copy.copy(fast)
+        plain.packed = None
+        unpacked = plain.sample_steps(b["inputs"], b["input_mask"], eps, steps)
+    scale = torch.tensor(net.config.scale)
+    rel = ((got - want).abs() / scale).max()
+    assert 1e-5 < rel < 0.02  # it rounds, to bfloat16's 2^-9 through two layers
+    torch.testing.assert_close(got, unpacked, rtol=0, atol=1e-6)
+    assert copy.deepcopy(net).sampler(torch.bfloat16) is not fast  # caches are not copied

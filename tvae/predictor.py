@@ -44,11 +44,15 @@ class Predictor:
     load one per thread.
     """
 
-    def __init__(self, forecaster: Any, kind: str, dtype: torch.dtype = torch.float32) -> None:
+    def __init__(self, forecaster: Any, kind: str, dtype: torch.dtype = torch.float32,
+                 live: bool = False) -> None:
         """Wraps a built forecaster (see `load_predictor` for checkpoints and ONNX files);
-        `dtype`: that of the TVAE's per-sample decoder layers."""
+        `dtype`: that of the TVAE's per-sample decoder layers. The weights are read once, at
+        the first prediction; `live`: read them at every prediction (a module in training)."""
         self.kind = kind
         self.dtype = dtype
+        self.live = live
+        self._sampler: Any = None
         self.forecaster = forecaster
         self.device = torch.device("cpu")  # ONNX Runtime, and modules without tensors
         if isinstance(forecaster, torch.nn.Module):
@@ -152,8 +156,10 @@ class Predictor:
 
     def sampler(self) -> Any:
         """The latent-noise sampling path (`TVAESampler`, or the ONNX model), else None."""
-        f = self.forecaster
-        return f.sampler(self.dtype) if hasattr(f, "sampler") else None
+        if self._sampler is None or self.live:
+            f = self.forecaster
+            self._sampler = f.sampler(self.dtype) if hasattr(f, "sampler") else False
+        return self._sampler or None
 
     def _sample(self, sampler: Any, values: torch.Tensor, mask: torch.Tensor,
                 steps: np.ndarray, n_samples: int, seed: int | None,
@@ -201,8 +207,9 @@ _COMPUTE_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
 def predictor_from_module(module: Any) -> Predictor:
-    """Predictor of an in-memory `ForecastModule` (its forecaster, not a copy)."""
-    return Predictor(module.forecaster, module.kind)
+    """Predictor of an in-memory `ForecastModule` (its forecaster, not a copy: it sees the
+    weights as they are at each prediction)."""
+    return Predictor(module.forecaster, module.kind, live=True)
 
 
 def _strip_prefix(state_dict: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:

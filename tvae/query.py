@@ -59,11 +59,12 @@ class QueryChecker:
         """Checked prediction times (K,), the grid step at or before each and the weight of
         the next step (linear interpolation)."""
         q = self.pred_times(pred_times, t0, where)
-        pos = (q - t0) / self.dt  # within [-tiny, T - 1 + tiny] after the window check
-        on_step = np.rint(pos)  # t0 + k·dt computed in floats lands a hair off step k: snap
-        pos = np.where(np.abs(pos - on_step) < 1e-6, on_step, pos)  # (weights < 1e-6 ignored)
-        step = np.floor(pos).clip(0, self.n_steps - 1).astype(np.int64)
-        frac = np.where(step < self.n_steps - 1, (pos - step).clip(0.0, None), 0.0)  # [0, 1)
+        pos = np.minimum(np.maximum((q - t0) / self.dt, 0.0), self.n_steps - 1.0)  # (K,)
+        # t0 + k·dt computed in floats lands a hair off step k: within 1e-6 of a step is on it
+        step = np.floor(pos + 1e-6)
+        frac = pos - step
+        frac = np.where(frac < 1e-6, 0.0, frac)  # [0, 1); 0 on a step (the last one included)
+        step = step.astype(np.int64)
         return q, step, frac
 
     def observations(

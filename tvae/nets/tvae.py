@@ -130,6 +130,11 @@ class TrajectoryVAE(nn.Module):
                 samplers[dtype] = (key, TVAESampler(self, dtype))
         return samplers[dtype][1]
 
+    def __getstate__(self) -> dict:
+        """Copies and pickles leave the prediction caches behind (rebuilt on first use)."""
+        state = super().__getstate__()
+        return {k: v for k, v in state.items() if k not in ("_samplers", "_param_list")}
+
     def loss_terms(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Negative ELBO per trajectory, averaged over the batch, and its two terms.
 

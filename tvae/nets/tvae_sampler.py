@@ -84,6 +84,7 @@ class TVAESampler:
         self.w_rows = w_rows.to(dtype)
         self.w_out = self.w_rows.t().contiguous() if self.fold else self.w_rows.t()  # (W, T·D)
         self.b_out = b_out.to(dtype)
+        self.packed = _packed(self.w_rows) if dtype == torch.bfloat16 else None
         self._unit_consts = torch.stack([self.loc, self.scale])  # (2, T·D), gathered together
         self.noise_var = net.noise_var.detach().cpu().numpy().astype(np.float64)  # (D,)
 
@@ -118,13 +119,14 @@ class TVAESampler:
         The log-variance is capped at LOGVAR_MAX (σ_z ≤ e^10, far beyond trained values) so
         that bounded input gives bounded samples: a ReLU net is piecewise linear, exp is not.
         """
-        h = _layers(pre[:, :self.split].relu(), self.encoder)
+        pre = pre.relu()  # (both branches start with a ReLU)
+        h = _layers(pre[:, :self.split], self.encoder)
         stats = torch.addmm(self.stats[1], h, self.stats[0])  # (B, 2Z)
         mu, log_std = stats[:, :self.latent_dim], stats[:, self.latent_dim:]
         log_std = log_std.clamp(max=self.log_std_max)
         if self.past is None:  # TVAE CI: the decoder does not see the past
             return mu, log_std, self.z_in[1][None]
-        hp = _layers(pre[:, self.split:].relu(), self.past)
+        hp = _layers(pre[:, self.split:], self.past)
         return mu, log_std, torch.addmm(self.z_in[1], hp, self.past_in)
 
     # --- the decoder side: once per sample ----------------------------------------------------
@@ -154,7 +156,11 @@ class TVAESampler:
 
     def _out(self, h: torch.Tensor, units: slice | torch.Tensor, n: int) -> torch.Tensor:
         """Output units (S, B, W) → (S, B, n, D) float32 metres."""
-        if isinstance(units, slice):  # a block of steps: the dtype's fast product
+        if isinstance(units, slice) and self.packed is not None:  # every unit, then slice
+            y = torch.ops.mkldnn._linear_pointwise(h.flatten(0, 1).to(self.dtype),
+                                                   self.packed, self.b_out, "none", [], "")
+            y = torch.addcmul(self.loc[units], y[:, units], self.scale[units])
+        elif isinstance(units, slice):  # a block of steps: the dtype's fast product
             y = torch.addmm(self.b_out[units], h.flatten(0, 1).to(self.dtype),
                             self.w_out[:, units])
             if not self.fold:
@@ -180,6 +186,21 @@ class TVAESampler:
         sorted distinct grid `steps` (R,) int64 (see `preactivations` for `span`)."""
         return self.sample_latents(self.summarise(self.preactivations(values, mask, span)),
                                    eps, steps)
+
+
+def _packed(weight: torch.Tensor) -> torch.Tensor | None:
+    """A bfloat16 (out, in) weight in oneDNN's blocked layout for its AMX/AVX-512 kernels
+    (~1.8x faster than addmm for 30 × 1024 × 648, which re-lays the weight out on every call),
+    or None where oneDNN's bfloat16 path is not there (other devices, builds without it).
+    These are the (private) operators of torch.compile's CPU freezing pass; results are equal
+    to addmm's."""
+    mkldnn = torch.ops.mkldnn
+    try:
+        if weight.device.type != "cpu" or not mkldnn._is_mkldnn_bf16_supported():
+            return None
+        return mkldnn._reorder_linear_weight(weight, 30)  # tuned for 30 rows, correct for any
+    except (AttributeError, RuntimeError):
+        return None
 
 
 def _layers(h: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
