@@ -122,8 +122,8 @@ class TrajectoryVAE(nn.Module):
         params = self.__dict__.get("_param_list")
         if params is None:  # .to() and load_state_dict keep the Parameter objects
             params = self.__dict__["_param_list"] = list(self.parameters())
-        key = tuple((t.data_ptr(), t._version)  # buffers are new tensors after .to(): fetch
-                    for t in (*params, self.scaler.loc, self.scaler.scale))
+        key = (self.config, *((t.data_ptr(), t._version)  # buffers: new tensors after .to()
+                              for t in (*params, self.scaler.loc, self.scaler.scale)))
         samplers = self.__dict__.setdefault("_samplers", {})  # dtype → (key, sampler)
         if samplers.get(dtype, (None,))[0] != key:
             with torch.no_grad():
