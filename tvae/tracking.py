@@ -64,7 +64,9 @@ class RunRecord:
     def beat(self) -> None:
         """The run's heartbeat tag = now: the process behind it is alive."""
         if self.logger is not None:
-            self.logger.experiment.set_tag(self.run_id, HEARTBEAT_TAG, f"{time.time():.0f}")
+            # whole seconds, rounded down: a beat never lies in the future (rounding to the
+            # nearest second could, and then `stale --older-than 0` missed a run just killed)
+            self.logger.experiment.set_tag(self.run_id, HEARTBEAT_TAG, str(int(time.time())))
 
     def go_live(self) -> None:
         """Training or testing starts: the run is RUNNING, whatever it was (a continued run may
