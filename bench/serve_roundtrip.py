@@ -43,6 +43,8 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=30.0, help="time limit")
     parser.add_argument("--given", type=int, default=30)
     parser.add_argument("--samples", type=int, default=30)
+    parser.add_argument("--encoding", choices=("binary", "json"), default="binary",
+                        help="the replies' encoding (see tvae.serve)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     times, obs = flight()
@@ -65,15 +67,16 @@ def main() -> None:
             server.wait(timeout=10)
     print(f"in-process predict: median {np.median(local):.3f} ms  p99 "
           f"{np.percentile(local, 99):.3f} ms")
-    print(f"tvae-serve round trip at {args.rate:g} requests/s, {len(rtt)} requests: p50 "
-          f"{np.percentile(rtt, 50):.3f} ms  p99 {np.percentile(rtt, 99):.3f} ms  (transport + "
-          f"JSON: {np.median(rtt) - np.median(local):.3f} ms at the median)")
+    print(f"tvae-serve round trip at {args.rate:g} requests/s, {len(rtt)} requests, "
+          f"{args.encoding} replies: p50 {np.percentile(rtt, 50):.3f} ms  p99 "
+          f"{np.percentile(rtt, 99):.3f} ms  (transport + encoding: "
+          f"{np.median(rtt) - np.median(local):.3f} ms at the median)")
 
 
 def _round_trips(endpoint: str, t, y, pred, args) -> np.ndarray:
     """Requests at a fixed rate (each starts on its tick), bounded in count and time."""
     out = []
-    with Client(endpoint, timeout_ms=5000) as client:
+    with Client(endpoint, timeout_ms=5000, encoding=args.encoding) as client:
         for _ in range(10):  # warm-up
             client.predict(t, y, pred, n_samples=args.samples)
         start = time.perf_counter()

@@ -44,11 +44,12 @@ def query(tiny_run):
     return f.times[:30], f.positions[:30], f.times[30:60]
 
 
-def test_round_trip_matches_the_predictor(server, query, tiny_run):
+@pytest.mark.parametrize("encoding", ["binary", "json"])
+def test_round_trip_matches_the_predictor(server, query, tiny_run, encoding):
     times, obs, pred = query
     obs = obs.copy()
     obs[4] = np.nan  # missing: sent as null
-    with Client(server["endpoint"]) as c:
+    with Client(server["endpoint"], encoding=encoding) as c:
         got = c.predict(times, obs, pred, n_samples=12, samples=True, seed=2)
         plain = c.predict(times, obs, pred, n_samples=12, seed=2)
     here = tvae.load_predictor(tiny_run["ckpt"]).predict(times, obs, pred, n_samples=12, seed=2)
@@ -68,6 +69,7 @@ def test_round_trip_matches_the_predictor(server, query, tiny_run):
     ({"times": [0.0], "obs": [[0, 0, 0]], "pred_times": [0.1], "n_samples": "30"}, "n_samples"),
     ({"times": [0.0], "obs": [[0, 0, 0]], "pred_times": [0.1], "schema": 7}, "schema 7"),
     ({"times": [0.0], "obs": [[0, 0, 0]], "pred_times": [0.1], "samples": "yes"}, "'samples'"),
+    ({"times": [0.0], "obs": [[0, 0, 0]], "pred_times": [0.1], "encoding": "xml"}, "'encoding'"),
 ])
 def test_bad_requests_get_error_replies_and_the_server_keeps_serving(server, query, request_,
                                                                      match):
@@ -96,6 +98,29 @@ def test_sigterm_stops_the_server_cleanly(tiny_run):
             proc.kill()
             proc.wait(timeout=10)
         proc.stdout.close()
+
+
+def test_a_binary_reply_is_a_json_header_and_raw_arrays(server, query):
+    """What a C++ client reads: the header names each array's dtype and shape, the frames
+    hold exactly those bytes."""
+    import json
+
+    import zmq
+
+    times, obs, pred = query
+    with zmq.Context() as ctx, ctx.socket(zmq.REQ) as sock:
+        sock.setsockopt(zmq.RCVTIMEO, 5000)
+        sock.connect(server["endpoint"])
+        sock.send(json.dumps({"times": times.tolist(), "obs": obs.tolist(),
+                              "pred_times": pred.tolist(), "n_samples": 8, "samples": True,
+                              "encoding": "binary"}).encode())
+        header, *frames = sock.recv_multipart()
+    specs = json.loads(header)["arrays"]
+    assert [s[0] for s in specs] == ["mean", "cov", "noise_var", "samples"]
+    assert [s[2] for s in specs] == [[30, 3], [30, 3, 3], [3], [8, 30, 3]]
+    for (_, dtype, shape), frame in zip(specs, frames, strict=True):
+        assert np.dtype(dtype).byteorder in "<|=" and len(frame) == np.dtype(dtype).itemsize \
+            * int(np.prod(shape))
 
 
 def test_a_client_without_a_server_times_out():

@@ -17,12 +17,16 @@ class ServerError(RuntimeError):
 
 
 class Client:
-    """REQ socket to a tvae-serve endpoint. `timeout_ms` bounds the wait for each reply."""
+    """REQ socket to a tvae-serve endpoint. `timeout_ms` bounds the wait for each reply;
+    `encoding`: "binary" (raw arrays, fast) or "json" (readable) replies to `predict`."""
 
-    def __init__(self, endpoint: str = "tcp://127.0.0.1:5555", timeout_ms: int = 5000) -> None:
+    def __init__(self, endpoint: str = "tcp://127.0.0.1:5555", timeout_ms: int = 5000,
+                 encoding: str = "binary") -> None:
         zmq = optional_module("zmq", "serve")
 
-        self.endpoint, self.timeout_ms = endpoint, timeout_ms
+        if encoding not in ("json", "binary"):
+            raise ValueError(f"encoding must be 'json' or 'binary', got {encoding!r}")
+        self.endpoint, self.timeout_ms, self.encoding = endpoint, timeout_ms, encoding
         self._context = zmq.Context()
         self._socket = self._connect()
 
@@ -36,17 +40,26 @@ class Client:
         return socket
 
     def request(self, message: dict[str, Any] | bytes) -> dict[str, Any]:
-        """Send one request (a dict, or raw bytes) and return the decoded reply as it came."""
+        """Send one request (a dict, or raw bytes) and return the decoded reply: its JSON
+        fields, with a binary reply's arrays decoded into numpy arrays."""
         zmq = optional_module("zmq", "serve")
 
         self._socket.send(message if isinstance(message, bytes) else json.dumps(message).encode())
         try:
-            return json.loads(self._socket.recv())
+            frames = self._socket.recv_multipart()
         except zmq.Again:
             self._socket.close()  # a REQ socket without its reply cannot send again
             self._socket = self._connect()
             raise TimeoutError(f"no reply from {self.endpoint} within {self.timeout_ms} ms") \
                 from None
+        reply = json.loads(frames[0])
+        specs = reply.pop("arrays", [])
+        if len(specs) != len(frames) - 1:
+            raise ServerError(f"a reply announced {len(specs)} arrays and carried "
+                              f"{len(frames) - 1}")
+        for (name, dtype, shape), data in zip(specs, frames[1:], strict=True):
+            reply[name] = np.frombuffer(data, dtype=np.dtype(dtype)).reshape(shape)
+        return reply
 
     def predict(self, times: Any, obs: Any, pred_times: Any, n_samples: int = 30,
                 samples: bool = False, t_start: float | None = None,
@@ -56,7 +69,7 @@ class Client:
         message = {"schema": SCHEMA, "times": np.asarray(times, dtype=np.float64).tolist(),
                    "obs": np.where(np.isnan(obs), None, obs).tolist(),
                    "pred_times": np.asarray(pred_times, dtype=np.float64).tolist(),
-                   "n_samples": n_samples, "samples": samples}
+                   "n_samples": n_samples, "samples": samples, "encoding": self.encoding}
         message.update({k: v for k, v in (("t_start", t_start), ("seed", seed)) if v is not None})
         reply = self.request(message)
         if "error" in reply:

@@ -5,10 +5,15 @@
 
 Request (JSON object): {"schema": 1 (optional), "times": [N], "obs": [N][D] (null or NaN =
 missing), "pred_times": [K], "n_samples": int (default 30), "samples": bool (default false),
-"t_start": float (optional), "seed": int (optional)}.
-Reply: {"schema": 1, "mean": [K][D], "cov": [K][D][D], "noise_var": [D], "samples": [S][K][D]
-(when asked)} or {"schema": 1, "error": "<message>"}. A bad request gets an error reply and
-the server goes on; SIGTERM or SIGINT stop it after the request in hand.
+"t_start": float (optional), "seed": int (optional), "encoding": "json" (default) or
+"binary"}.
+Reply, "json": one frame {"schema": 1, "mean": [K][D], "cov": [K][D][D], "noise_var": [D],
+"samples": [S][K][D] (when asked)}. "binary": a multipart message, first the JSON header
+{"schema": 1, "arrays": [[name, dtype, shape], ...]} (dtype a numpy string such as "<f4"),
+then one frame per array with its raw C-order bytes: the same arrays without the cost of
+printing and parsing thousands of decimal numbers. Errors are always one JSON frame
+{"schema": 1, "error": "<message>"}. A bad request gets an error reply and the server goes
+on; SIGTERM or SIGINT stop it after the request in hand.
 """
 
 from __future__ import annotations
@@ -16,7 +21,6 @@ from __future__ import annotations
 import json
 import signal
 import sys
-from typing import Any
 
 import numpy as np
 
@@ -25,12 +29,14 @@ from tvae.client import SCHEMA
 from tvae.extras import optional_module
 from tvae.predictor import Predictor, load_predictor
 
-FIELDS = {"schema", "times", "obs", "pred_times", "n_samples", "samples", "t_start", "seed"}
+FIELDS = {"schema", "times", "obs", "pred_times", "n_samples", "samples", "t_start", "seed",
+          "encoding"}
+ENCODINGS = ("json", "binary")
 POLL_MS = 100  # how often the loop looks for a stop signal while idle
 
 
-def answer(predictor: Predictor, request: bytes) -> dict[str, Any]:
-    """The reply to one raw request; any bad input becomes an error reply naming it."""
+def answer(predictor: Predictor, request: bytes) -> list[bytes]:
+    """The reply frames to one raw request; any bad input becomes an error reply naming it."""
     try:
         msg = json.loads(request)
         if not isinstance(msg, dict):
@@ -45,6 +51,9 @@ def answer(predictor: Predictor, request: bytes) -> dict[str, Any]:
                              f"{SCHEMA})")
         if not isinstance(msg.get("samples", False), bool):
             raise ValueError(f"'samples' must be true or false, got {msg['samples']!r}")
+        if msg.get("encoding", "json") not in ENCODINGS:
+            raise ValueError(f"'encoding' must be one of {list(ENCODINGS)}, got "
+                             f"{msg['encoding']!r}")
         obs = np.array(msg["obs"], dtype=np.float64)  # null -> NaN: a missing observation
         f = predictor.predict(np.array(msg["times"], dtype=np.float64),
                               obs.reshape(-1, predictor.dim) if obs.size == 0 else obs,
@@ -52,12 +61,22 @@ def answer(predictor: Predictor, request: bytes) -> dict[str, Any]:
                               n_samples=msg.get("n_samples", 30), t_start=msg.get("t_start"),
                               seed=msg.get("seed"))
     except (ValueError, TypeError) as exc:  # json.JSONDecodeError is a ValueError
-        return {"schema": SCHEMA, "error": str(exc)}
-    reply = {"schema": SCHEMA, "mean": f.mean.tolist(), "cov": f.cov.tolist(),
-             "noise_var": f.noise_var.tolist()}
+        return [error_reply(str(exc))]
+    arrays = {"mean": f.mean, "cov": f.cov, "noise_var": f.noise_var}
     if msg.get("samples", False):
-        reply["samples"] = f.samples.tolist()
-    return reply
+        arrays["samples"] = f.samples
+    if msg.get("encoding", "json") == "json":
+        return [json.dumps({"schema": SCHEMA, **{k: a.tolist() for k, a in arrays.items()}}
+                           ).encode()]
+    header = {"schema": SCHEMA, "arrays": [[k, a.dtype.newbyteorder("<").str, list(a.shape)]
+                                           for k, a in arrays.items()]}
+    return [json.dumps(header).encode(),
+            *(np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes()
+              for a in arrays.values())]
+
+
+def error_reply(message: str) -> bytes:
+    return json.dumps({"schema": SCHEMA, "error": message}).encode()
 
 
 def serve(predictor: Predictor, endpoint: str = "tcp://127.0.0.1:5555") -> None:
@@ -77,10 +96,10 @@ def serve(predictor: Predictor, endpoint: str = "tcp://127.0.0.1:5555") -> None:
             if socket.poll(POLL_MS):
                 request = socket.recv()
                 try:
-                    reply = answer(predictor, request)
+                    frames = answer(predictor, request)
                 except Exception as exc:  # a bug must not take the server down: say it
-                    reply = {"schema": SCHEMA, "error": f"internal error: {exc!r}"}
-                socket.send(json.dumps(reply).encode())
+                    frames = [error_reply(f"internal error: {exc!r}")]
+                socket.send_multipart(frames)
     finally:
         socket.close()
         context.term()
