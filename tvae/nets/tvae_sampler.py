@@ -4,13 +4,16 @@
 A prediction for one trajectory is ~10 small matrix products and one large one (the output
 layer, 30 samples × 1024 × 3·R); at sub-millisecond budgets the per-operation overhead of
 nn.Module calls and layout copies costs as much as the arithmetic. So the sampler keeps:
-- the encoder's and the past branch's first layers as one (T·(D+1), H_e + H_p) matrix, of
-  which a query reads only the rows of its observed steps (the input is zero elsewhere);
-- the latent mean and log-variance layers as one product;
+- the encoder's and the past branch's first layers as one (T·(D+1), H_e + H_p) matrix with
+  the standardisation folded in, of which a query reads only the rows of its observed steps
+  (the input is zero elsewhere);
+- the latent mean and log σ_z (temperature included) as one product;
 - the z-independent part of the first decoder layer (past term + bias) computed once per
   trajectory, not once per sample;
-- the output layer in the layout MKL multiplies fastest for its dtype, sliced to the asked
-  grid steps, with the de-standardisation fused into one multiply-add.
+- the output layer in the layout that multiplies fastest for its dtype (MKL's (in, out) in
+  float32, with the de-standardisation folded in; oneDNN's packed AMX layout in bfloat16),
+  restricted to the asked grid steps.
+Its weights are copies (about the model's size again), rebuilt when the model's change.
 Shapes: B trajectories, S samples, T grid steps, D dimensions, Z latent size, R decoded steps.
 """
 
