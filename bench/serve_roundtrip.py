@@ -43,7 +43,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=30.0, help="time limit")
     parser.add_argument("--given", type=int, default=30)
     parser.add_argument("--samples", type=int, default=30)
-    parser.add_argument("--encoding", choices=("binary", "json"), default="binary",
+    parser.add_argument("--encoding", choices=("binary", "json"), default="json",
                         help="the replies' encoding (see tvae.serve)")
     args = parser.parse_args()
     torch.set_num_threads(1)

@@ -236,3 +236,11 @@ def test_physics_loss_is_the_gaussian_nll_of_the_future_under_its_samples(monkey
         r2 = (values[b, future].double() - mean[b, future]) ** 2 / var[b, future]
         expected.append(0.5 * (r2 + torch.log(var[b, future]) + np.log(2 * np.pi)).sum())
     assert float(got) == pytest.approx(float(torch.stack(expected).mean()), rel=1e-5)
+
+
+@pytest.mark.parametrize("dt, stride", [(1 / 180, 14), (1 / 100, 8), (1 / 30, 2), (0.5, 1)])
+def test_the_default_integration_step_is_the_nearest_0_08_s(dt, stride):
+    f = _physics_predictor(integration_stride=0, dt=dt).forecaster
+    assert f.stride == stride
+    with pytest.raises(ValueError, match="integration_stride must be >= 1, or 0"):
+        _physics_predictor(integration_stride=-1)

@@ -186,3 +186,46 @@ def test_physics_training_is_left_uncalibrated(make_cfg):
     result = run_training(cfg)
     assert not any(k.startswith("calibration/") for k in result.metrics)
     assert np.isfinite(result.metrics["val/err_mean"])
+
+
+def test_a_checkpoint_from_before_the_temperature_resumes_and_calibrates(tiny_run, val_flights,
+                                                                         tmp_path):
+    """Checkpoints written before latent_temperature existed lack the key: they load, resume
+    and calibrate as τ = 1."""
+    from tvae.checkpoint import check_resumable
+
+    ckpt = torch.load(tiny_run["ckpt"], weights_only=True)
+    configured = ckpt["hyper_parameters"]  # today's config: τ = 1
+    del ckpt["hyper_parameters"]["config"]["latent_temperature"]
+    old = tmp_path / "old.ckpt"
+    torch.save(ckpt, old)
+    check_resumable(old, read_checkpoint(old), {**configured, "config": {
+        **configured["config"], "latent_temperature": 1.0}})
+    with pytest.raises(ValueError, match=r"latent_temperature: 1.0 → 2.0"):
+        check_resumable(old, read_checkpoint(old), {**configured, "config": {
+            **configured["config"], "latent_temperature": 2.0}})
+    sharp = _variant(old, tmp_path / "sharp.ckpt", log_noise=SHARP_LOG_NOISE)
+    result = calibrate_checkpoint(sharp, tmp_path / "cal.ckpt", val_flights, repeats=1)
+    assert result.initial_temperature == 1.0 and result.temperature > 1.0
+
+
+def test_a_failed_calibration_leaves_the_trained_run_whole(make_cfg, monkeypatch):
+    """No τ reaches nominal (the 2-epoch model's noise is too wide): training still tests,
+    keeps τ = 1 in best.ckpt and records why in the run, instead of ending in an error."""
+    import mlflow
+
+    import tvae.calibration as cal
+
+    def failing_fit(*args, **kwargs):
+        raise CalibrationError("no τ reaches nominal (made up for the test)")
+
+    monkeypatch.setattr(cal, "fit_temperature", failing_fit)
+    cfg = make_cfg(*TINY, "calibration.enabled=true")
+    result = run_training(cfg)
+    assert "test/err_given30" in result.metrics
+    assert not any(k.startswith("calibration/") for k in result.metrics)
+    best = read_checkpoint(result.best_checkpoint)
+    assert best["hyper_parameters"]["config"]["latent_temperature"] == 1.0
+    run = mlflow.MlflowClient(cfg.paths.mlflow_uri).get_run(result.run_id)
+    assert "no τ reaches nominal" in run.data.tags["calibration_error"]
+    assert run.info.status == "FINISHED"

@@ -374,3 +374,9 @@ def test_spin_is_in_the_flights_frame_and_turned_flights_mirror_the_others():
 def test_simulator_rejects_bad_ranges(kwargs, match):
     with pytest.raises(ValueError, match=match):
         BallSimulator(**kwargs)
+
+
+@pytest.mark.parametrize("stride", [1, 8])
+def test_integrating_no_flights_gives_no_positions(stride):
+    out = BallPhysics().integrate(np.zeros((0, 3)), np.zeros((0, 3)), 20, 0.01, stride)
+    assert out.shape == (0, 20, 3)

@@ -71,3 +71,26 @@ def test_session_of_a_model_without_incremental_layers(predictor, stream):
     pred = times[30:40]
     np.testing.assert_allclose(s.predict(pred, seed=1).samples,
                                physics.predict(times[:30], obs[:30], pred, seed=1).samples)
+
+
+def test_a_session_of_a_live_predictor_keeps_the_weights_it_started_with(predictor, stream):
+    """A predictor of a module in training re-reads its weights at each prediction; a session
+    sums first-layer terms of the weights it started with, so it predicts with those throughout
+    (never a mix of old sums and new layers)."""
+    import copy
+
+    times, obs = stream
+    net = copy.deepcopy(predictor.forecaster)
+    frozen = Predictor(copy.deepcopy(net), "tvae")
+    live = Predictor(net, "tvae", live=True)
+    s = live.session(t_start=times[0])
+    for t, y in zip(times[:20], obs[:20], strict=True):
+        s.observe(t, y)
+    with torch.no_grad():
+        net.z_in.bias.add_(1.0)  # a training step, in place
+    pred = times[0] + np.linspace(0.3, predictor.horizon, 10)
+    a = s.predict(pred, n_samples=8, seed=1)
+    b = frozen.predict(times[:20], obs[:20], pred, n_samples=8, seed=1)
+    np.testing.assert_allclose(a.samples, b.samples, rtol=1e-5, atol=1e-5)
+    moved = live.predict(times[:20], obs[:20], pred, n_samples=8, seed=1)
+    assert np.abs(moved.samples - b.samples).max() > 1e-3  # the live predictor saw the step

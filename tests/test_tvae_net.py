@@ -204,17 +204,20 @@ def test_latent_temperature_scales_the_latent_spread_only():
         dataclasses.replace(net.config, latent_temperature=0.0).validate()
 
 
-def test_bfloat16_sampler_is_the_same_model_to_its_rounding_with_or_without_packing():
+@pytest.mark.parametrize("steps", [np.arange(3, 12), np.array([0, 7, 11])])  # dense, scattered
+def test_bfloat16_sampler_is_the_same_model_to_its_rounding_with_or_without_packing(steps):
     """bfloat16 decodes with oneDNN's packed weights where it can, else with addmm: both are
-    the float32 function up to bfloat16 rounding, and equal to each other."""
+    the float32 function up to bfloat16 rounding (here through a hidden layer and the output
+    layer), and equal to each other."""
     import copy
 
-    net = _net().eval()
+    net = _net(decoder_out_hidden=(16, 8)).eval()
     b = _batch()
-    eps, steps = torch.randn(30, 5, 4), np.arange(3, 12)
+    eps = torch.randn(30, 5, 4)
     with torch.no_grad():
         want = net.sampler().sample_steps(b["inputs"], b["input_mask"], eps, steps)
         fast = net.sampler(torch.bfloat16)
+        assert fast.hidden[0][0].dtype == torch.bfloat16
         assert (fast.packed is not None) == torch.ops.mkldnn._is_mkldnn_bf16_supported()
         got = fast.sample_steps(b["inputs"], b["input_mask"], eps, steps)
         plain = copy.copy(fast)
@@ -224,4 +227,28 @@ def test_bfloat16_sampler_is_the_same_model_to_its_rounding_with_or_without_pack
     rel = ((got - want).abs() / scale).max()
     assert 1e-5 < rel < 0.02  # it rounds, to bfloat16's 2^-9 through two layers
     torch.testing.assert_close(got, unpacked, rtol=0, atol=1e-6)
-    assert copy.deepcopy(net).sampler(torch.bfloat16) is not fast  # caches are not copied
+    assert "_samplers" not in copy.deepcopy(net).__dict__  # caches are not copied
+
+
+def test_a_built_sampler_is_a_frozen_copy_and_the_next_one_sees_the_change():
+    """Every tensor of a sampler is a copy: an in-place update of the module (training)
+    changes the module's next sampler, never one already handed out."""
+    net = _net().eval()
+    b = _batch()
+    eps = torch.randn(3, 5, 4)
+    old = net.sampler()
+    before = old.sample_steps(b["inputs"], b["input_mask"], eps)
+    with torch.no_grad():
+        for layer in (net.z_in, net.encoder[0], net.encoder[2] if len(net.encoder) > 2 else
+                      net.enc_mean, net.past_net[0]):
+            layer.bias.add_(0.5)
+    torch.testing.assert_close(old.sample_steps(b["inputs"], b["input_mask"], eps), before,
+                               rtol=0, atol=0)
+    new = net.sampler()
+    assert new is not old
+    torch.testing.assert_close(new.sample_steps(b["inputs"], b["input_mask"], eps),
+                               net.decode_draws(b["inputs"], b["input_mask"], eps),
+                               rtol=1e-5, atol=1e-5)
+    net.load_state_dict(_net().state_dict())  # reloading: in-place copies, seen too
+    torch.testing.assert_close(net.sampler().sample_steps(b["inputs"], b["input_mask"], eps),
+                               before, rtol=1e-6, atol=1e-6)

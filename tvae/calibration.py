@@ -36,6 +36,7 @@ from tvae.checkpoint import FORMAT_KEY, read_checkpoint
 from tvae.checkpointing import save_atomically
 from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
 from tvae.forecaster import build_forecaster
+from tvae.nets.tvae import TVAEConfig
 from tvae.predictor import Predictor
 
 log = logging.getLogger(__name__)
@@ -81,10 +82,11 @@ class Calibration:
 def _tvae_parts(ckpt: dict[str, Any], source: str) -> tuple[dict[str, Any], dict[str, Any]]:
     """(config, forecaster state dict) of a TVAE checkpoint; CalibrationError for other kinds."""
     kind = ckpt[FORMAT_KEY]["kind"]
-    config = ckpt["hyper_parameters"]["config"]
-    if kind != "tvae" or KEY not in config:
+    if kind != "tvae":
         raise CalibrationError(f"{source}: a {kind} model has no latent temperature to "
                                "calibrate; only TVAE checkpoints (model=tvae or tvae_ci) can be")
+    # through the config class: a checkpoint from before the temperature existed gets τ = 1
+    config = TVAEConfig.from_dict(ckpt["hyper_parameters"]["config"]).to_dict()
     state = {k.removeprefix("forecaster."): v for k, v in ckpt["state_dict"].items()
              if k.startswith("forecaster.")}
     return dict(config), state

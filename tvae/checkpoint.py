@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from tvae.forecaster import KINDS
+from tvae.forecaster import KINDS, forecaster_class
 
 FORMAT_KEY = "tvae_format"
 FORMAT_VERSION = 2  # 2: hyper_parameters = {kind, config, val_given}
@@ -51,12 +51,25 @@ def check_resumable(path: str | Path, ckpt: Mapping[str, Any],
     holds (same kind, config and validation setting). Checked before anything is loaded or
     logged: a mismatch is this ValueError naming each differing key, old → new, instead of a
     state-dict error deep inside Lightning after the checkpoint's MLflow run was touched."""
-    diffs = _differences(ckpt["hyper_parameters"], hparams)
+    diffs = _differences(_current_form(ckpt), hparams)
     if diffs:
         raise ValueError(f"ckpt_path={path} holds another model than the one configured, so "
                          f"training cannot resume from it (checkpoint → configured): "
                          f"{'; '.join(diffs)}. Resume with the checkpoint's settings, or train "
                          "anew without ckpt_path.")
+
+
+def _current_form(ckpt: Mapping[str, Any]) -> dict[str, Any]:
+    """The checkpoint's hyperparameters with its model config read by today's config class,
+    so that fields added since it was written compare as their defaults (a TVAE from before
+    `latent_temperature` resumes as τ = 1); a config today's code cannot read stays as it is."""
+    stored = dict(ckpt["hyper_parameters"])
+    try:
+        cls = forecaster_class(ckpt[FORMAT_KEY]["kind"]).Config
+        stored["config"] = cls.from_dict(stored["config"]).to_dict()
+    except (TypeError, ValueError):
+        pass
+    return stored
 
 
 class _Absent:

@@ -18,10 +18,11 @@ class ServerError(RuntimeError):
 
 class Client:
     """REQ socket to a tvae-serve endpoint. `timeout_ms` bounds the wait for each reply;
-    `encoding`: "binary" (raw arrays, fast) or "json" (readable) replies to `predict`."""
+    `encoding`: replies to `predict` as "json" (the protocol's default, which every version
+    of the server speaks) or "binary" (raw arrays: about half the round trip)."""
 
     def __init__(self, endpoint: str = "tcp://127.0.0.1:5555", timeout_ms: int = 5000,
-                 encoding: str = "binary") -> None:
+                 encoding: str = "json") -> None:
         zmq = optional_module("zmq", "serve")
 
         if encoding not in ("json", "binary"):
@@ -41,7 +42,7 @@ class Client:
 
     def request(self, message: dict[str, Any] | bytes) -> dict[str, Any]:
         """Send one request (a dict, or raw bytes) and return the decoded reply: its JSON
-        fields, with a binary reply's arrays decoded into numpy arrays."""
+        fields, with a binary reply's arrays decoded into (writable) numpy arrays."""
         zmq = optional_module("zmq", "serve")
 
         self._socket.send(message if isinstance(message, bytes) else json.dumps(message).encode())
@@ -58,7 +59,7 @@ class Client:
             raise ServerError(f"a reply announced {len(specs)} arrays and carried "
                               f"{len(frames) - 1}")
         for (name, dtype, shape), data in zip(specs, frames[1:], strict=True):
-            reply[name] = np.frombuffer(data, dtype=np.dtype(dtype)).reshape(shape)
+            reply[name] = np.frombuffer(data, dtype=np.dtype(dtype)).reshape(shape).copy()
         return reply
 
     def predict(self, times: Any, obs: Any, pred_times: Any, n_samples: int = 30,

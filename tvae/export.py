@@ -111,7 +111,7 @@ class OnnxForecaster:
     def sample_steps(self, values: torch.Tensor, mask: torch.Tensor, eps: torch.Tensor,
                      steps: np.ndarray | None = None,
                      span: tuple[int, int] | None = None) -> torch.Tensor:
-        """As `TrajectoryVAE.sample_steps` (the graph decodes every step; span is unused)."""
+        """As `TVAESampler.sample_steps` (the graph decodes every step; span is unused)."""
         feeds = {"values": np.ascontiguousarray(values.numpy(), dtype=np.float32),
                  "mask": mask.numpy().astype(np.float32),
                  "eps": np.ascontiguousarray(eps.numpy(), dtype=np.float32)}

@@ -47,7 +47,7 @@ class Predictor:
     def __init__(self, forecaster: Any, kind: str, dtype: torch.dtype = torch.float32,
                  live: bool = False) -> None:
         """Wraps a built forecaster (see `load_predictor` for checkpoints and ONNX files);
-        `dtype`: that of the TVAE's per-sample decoder layers. The weights are read once, at
+        `dtype`: that of the TVAE's decoder layers after the first. The weights are read once, at
         the first prediction; `live`: read them at every prediction (a module in training)."""
         self.kind = kind
         self.dtype = dtype
@@ -125,9 +125,10 @@ class Predictor:
 
     # --- sampling --------------------------------------------------------------------------------
     def forecast(self, queries: list[GridQuery], n_samples: int, seed: int | None,
-                 pre: torch.Tensor | None = None) -> list[Forecast]:
+                 pre: tuple[Any, torch.Tensor] | None = None) -> list[Forecast]:
         """Forecasts for checked queries: sample the needed grid steps, interpolate, check.
-        `pre`: the TVAE's first-layer pre-activations when a streaming session has them."""
+        `pre`: a streaming session's TVAE sampler and the first-layer pre-activations it
+        computed with it (the rest of the path must be that sampler's too)."""
         if len(queries) == 1:  # the control-loop case: no stacking
             q = queries[0]
             steps = q.step if not q.frac.any() else np.union1d(q.step, q.step[q.frac > 0] + 1)
@@ -141,7 +142,7 @@ class Predictor:
         if not (steps[1:] > steps[:-1]).all():
             steps = np.unique(steps)  # (R,) sorted distinct
         with torch.inference_mode():
-            sampler = self.sampler()
+            sampler = self.sampler() if pre is None else pre[0]
             grid = self._sample(sampler, torch.from_numpy(values).to(self.device, torch.float32),
                                 torch.from_numpy(mask).to(self.device), steps, n_samples, seed,
                                 span, pre)
@@ -156,15 +157,17 @@ class Predictor:
 
     def sampler(self) -> Any:
         """The latent-noise sampling path (`TVAESampler`, or the ONNX model), else None."""
+        f = self.forecaster
+        if not hasattr(f, "sampler"):
+            return None
         if self._sampler is None or self.live:
-            f = self.forecaster
-            self._sampler = f.sampler(self.dtype) if hasattr(f, "sampler") else False
-        return self._sampler or None
+            self._sampler = f.sampler(self.dtype)
+        return self._sampler
 
     def _sample(self, sampler: Any, values: torch.Tensor, mask: torch.Tensor,
                 steps: np.ndarray, n_samples: int, seed: int | None,
                 span: tuple[int, int] | None = None,
-                pre: torch.Tensor | None = None) -> torch.Tensor:
+                pre: tuple[Any, torch.Tensor] | None = None) -> torch.Tensor:
         """(B, T, D) metres + (B, T) mask → samples (S, B, R, D) metres at grid `steps` (R,).
 
         Latent-noise models get their standard-normal draws here, other kinds draw their own;
@@ -177,7 +180,7 @@ class Predictor:
             shape = (n_samples, batch if seed is None else 1, sampler.latent_dim)
             eps = torch.randn(shape, generator=gen, device=self.device).expand(-1, batch, -1)
             if pre is not None:
-                return sampler.sample_latents(sampler.summarise(pre), eps, steps)
+                return sampler.sample_latents(sampler.summarise(pre[1]), eps, steps)
             return sampler.sample_steps(values, mask, eps, steps, span)
         return self.forecaster.sample(values, mask, n_samples, None if seed is None else gen
                                       )[:, :, torch.from_numpy(steps).to(self.device)]
@@ -223,7 +226,7 @@ def load_predictor(
     Runtime on the CPU), into its predictor.
 
     device: where the network runs (CPU unless asked). dtype: "float32", or "bfloat16" for the
-    per-sample decoder layers of the TVAE (faster on CPUs with AMX or on GPUs; see README for
+    TVAE's decoder layers after the first (faster on CPUs with AMX or on GPUs; see README for
     the rounding).
     """
     if dtype not in _COMPUTE_DTYPES:

@@ -1,4 +1,4 @@
-"""`tvae-serve`: predictions over ZeroMQ REQ/REP, one JSON message per request and reply.
+"""`tvae-serve`: predictions over ZeroMQ REQ/REP, a JSON request, a JSON or binary reply.
 
     tvae-serve ckpt=best.ckpt                      # tcp://127.0.0.1:5555; or endpoint=...
     tvae.client.Client("tcp://127.0.0.1:5555").predict(times, obs, pred_times)

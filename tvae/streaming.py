@@ -84,4 +84,5 @@ class Session:
         values[mask] = self._sums[mask] / self._counts[mask, None]
         query = GridQuery(self.t_start, values, mask,
                           *p.checker.positions(pred_times, self.t_start, ""))
-        return p.forecast([query], n_samples, check_seed(seed), pre=self._pre)[0]
+        return p.forecast([query], n_samples, check_seed(seed),
+                          pre=(self._sampler, self._pre))[0]

@@ -137,27 +137,37 @@ def _calibrate(cfg: DictConfig, trainer: L.Trainer, model: ForecastModule, datam
     (`tvae.calibration`) and written into the best checkpoint, which the test, the figure and
     every later use then read; the in-memory model samples with it too. Other kinds have no
     temperature and are left as they are."""
-    from tvae.calibration import KEY, calibrate_checkpoint, with_temperature
+    from tvae.calibration import KEY, CalibrationError, calibrate_checkpoint, with_temperature
 
     if KEY not in model.hparams["config"]:
         log.info("calibration.enabled: a %s model has no latent temperature; not calibrated",
                  model.model_name)
         return {}
-    if not best:
-        raise ValueError("calibration.enabled writes the fitted temperature into the best "
-                         "checkpoint, and this run has none (callbacks=default keeps one)")
     settings, out = cfg.calibration, {}
     if rank_zero_only.rank == 0:  # one writer; under DDP the others wait for the file
-        result = calibrate_checkpoint(
-            best, best, [(f.times, f.positions) for f in datamodule.val_flights],
-            list(settings.given), int(settings.n_samples), int(settings.seed),
-            int(settings.repeats))
-        log.info("calibration: %s", result.describe())
-        out = result.metrics()
-        if record.logger is not None:
-            for key, value in out.items():
-                record.logger.experiment.log_metric(record.run_id, key, value)
+        try:
+            if not best:
+                raise CalibrationError("calibration.enabled writes the fitted temperature into "
+                                       "the best checkpoint, and this run has none "
+                                       "(callbacks=default keeps one)")
+            result = calibrate_checkpoint(
+                best, best, [(f.times, f.positions) for f in datamodule.val_flights],
+                list(settings.given), int(settings.n_samples), int(settings.seed),
+                int(settings.repeats))
+        except CalibrationError as exc:  # the trained model stands; say why it is uncalibrated
+            log.warning("calibration failed, the model keeps its temperature: %s", exc)
+            if record.logger is not None:
+                record.logger.experiment.set_tag(record.run_id, "calibration_error",
+                                                 str(exc)[:4000])
+        else:
+            log.info("calibration: %s", result.describe())
+            out = result.metrics()
+            if record.logger is not None:
+                for key, value in out.items():
+                    record.logger.experiment.log_metric(record.run_id, key, value)
     trainer.strategy.barrier("calibration")
+    if not best:
+        return out
     tau = read_checkpoint(best)["hyper_parameters"]["config"][KEY]
     model.forecaster = with_temperature(model.forecaster, model.kind, tau)
     model.hparams["config"] = model.forecaster.config.to_dict()

@@ -122,8 +122,11 @@ class TrajectoryVAE(nn.Module):
         params = self.__dict__.get("_param_list")
         if params is None:  # .to() and load_state_dict keep the Parameter objects
             params = self.__dict__["_param_list"] = list(self.parameters())
-        key = (self.config, *((t.data_ptr(), t._version)  # buffers: new tensors after .to()
-                              for t in (*params, self.scaler.loc, self.scaler.scale)))
+        tensors = (*params, self.scaler.loc, self.scaler.scale)  # buffers: new after .to()
+        try:
+            key = (self.config, *((t.data_ptr(), t._version) for t in tensors))
+        except RuntimeError:  # inference tensors (built in inference_mode) have no versions
+            key = (self.config, *(t.data_ptr() for t in tensors))
         samplers = self.__dict__.setdefault("_samplers", {})  # dtype → (key, sampler)
         if samplers.get(dtype, (None,))[0] != key:
             with torch.no_grad():

@@ -10,10 +10,11 @@ nn.Module calls and layout copies costs as much as the arithmetic. So the sample
 - the latent mean and log σ_z (temperature included) as one product;
 - the z-independent part of the first decoder layer (past term + bias) computed once per
   trajectory, not once per sample;
-- the output layer in the layout that multiplies fastest for its dtype (MKL's (in, out) in
-  float32, with the de-standardisation folded in; oneDNN's packed AMX layout in bfloat16),
-  restricted to the asked grid steps.
-Its weights are copies (about the model's size again), rebuilt when the model's change.
+- the output layer in the layout that multiplies fastest for its dtype: MKL's (in, out) in
+  float32, with the de-standardisation folded in, restricted to the asked grid steps; in
+  bfloat16 oneDNN's packed AMX layout, all steps at once (cheaper than a restricted addmm).
+Its tensors are copies (about twice the model's size: the output layer is kept in two layouts),
+rebuilt when the model's weights change (`TrajectoryVAE.sampler`).
 Shapes: B trajectories, S samples, T grid steps, D dimensions, Z latent size, R decoded steps.
 """
 
@@ -41,7 +42,7 @@ def _in_out(layer: nn.Linear, dtype: torch.dtype = torch.float32) -> tuple[torch
     """(in, out) weight and bias: MKL's float32 GEMM is ~1.4x faster on that layout than on the
     (out, in) one that F.linear passes (measured for 30 × 1024 × 648)."""
     w = layer.weight.detach().t().contiguous().to(dtype)
-    return w, None if layer.bias is None else layer.bias.detach().to(dtype)
+    return w, None if layer.bias is None else layer.bias.detach().to(dtype, copy=True)
 
 
 class TVAESampler:
@@ -87,7 +88,7 @@ class TVAESampler:
         self.w_rows = w_rows.to(dtype)
         self.w_out = self.w_rows.t().contiguous() if self.fold else self.w_rows.t()  # (W, T·D)
         self.b_out = b_out.to(dtype)
-        self.packed = _packed(self.w_rows) if dtype == torch.bfloat16 else None
+        self.packed = _packed(self.w_rows, self.b_out) if dtype == torch.bfloat16 else None
         self._unit_consts = torch.stack([self.loc, self.scale])  # (2, T·D), gathered together
         self.noise_var = net.noise_var.detach().cpu().numpy().astype(np.float64)  # (D,)
 
@@ -191,18 +192,23 @@ class TVAESampler:
                                    eps, steps)
 
 
-def _packed(weight: torch.Tensor) -> torch.Tensor | None:
+def _packed(weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor | None:
     """A bfloat16 (out, in) weight in oneDNN's blocked layout for its AMX/AVX-512 kernels
     (~1.8x faster than addmm for 30 × 1024 × 648, which re-lays the weight out on every call),
-    or None where oneDNN's bfloat16 path is not there (other devices, builds without it).
-    These are the (private) operators of torch.compile's CPU freezing pass; results are equal
-    to addmm's."""
+    or None where oneDNN's bfloat16 path is not there (other devices, builds without it, a torch
+    whose private operators differ: these are torch.compile's CPU freezing operators, so the
+    packed product is tried once here and must equal addmm's)."""
     mkldnn = torch.ops.mkldnn
     try:
         if weight.device.type != "cpu" or not mkldnn._is_mkldnn_bf16_supported():
             return None
-        return mkldnn._reorder_linear_weight(weight, 30)  # tuned for 30 rows, correct for any
-    except (AttributeError, RuntimeError):
+        packed = mkldnn._reorder_linear_weight(weight, 30)  # tuned for 30 rows, any is right
+        probe = torch.linspace(-1, 1, 2 * weight.shape[1]).view(2, -1).to(weight.dtype)
+        got = mkldnn._linear_pointwise(probe, packed, bias, "none", [], "")
+        if not torch.equal(got, torch.addmm(bias, probe, weight.t())):
+            return None
+        return packed
+    except (AttributeError, RuntimeError, TypeError):
         return None
 
 

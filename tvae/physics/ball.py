@@ -75,12 +75,12 @@ class BallPhysics:
         samples). Returns (..., n_steps, 3). The integrator takes Runge-Kutta 4 steps of
         stride·dt; in a step that crosses the plane the ball flies to the contact point,
         bounces and flies the rest of the step. With stride > 1 the positions between steps
-        are cubic Hermite interpolants of the step ends' positions and velocities (piecewise
-        around a bounce): far fewer Python-level steps for ~1e-6 m of difference at stride 8
-        and 180 Hz. `bounced` (batch shape): bounces that already happened before the initial
-        states (default none). `spin` (..., 3): initial angular velocity (rad/s), constant in
-        flight (the air's torque on it is neglected) and changed by bounces; None or zero
-        skips the Magnus terms.
+        are quintic Hermite interpolants of the step ends' positions, velocities and
+        accelerations (piecewise around a bounce): far fewer Python-level steps for ~2e-6 m of
+        difference at stride 8 and ~2e-5 m at stride 14 (0.08 s) and 180 Hz. `bounced` (batch
+        shape): bounces that already happened before the initial states (default none).
+        `spin` (..., 3): initial angular velocity (rad/s), constant in flight (the air's torque
+        on it is neglected) and changed by bounces; None or zero skips the Magnus terms.
         """
         return _integrate([self], pos0, vel0, n_steps, dt, stride, bounced, spin)
 
@@ -178,7 +178,7 @@ def _integrate(
         if j == n_nodes - 1:
             break
         new_pos, new_vel = _rk4(pos, vel, h, rows, lift, acc)
-        if new_pos[:, 2].min() < lowest_table:
+        if n and new_pos[:, 2].min() < lowest_table:
             hit = (new_pos[:, 2] < rows.table_z) & (new_vel[:, 2] < 0)
             hit &= bounces < rows.max_bounces
             if hit.any():
@@ -291,7 +291,8 @@ def _hermite_grid(nodes, n_steps, stride, h):
     start, end = [x[:, :-1] for x in nodes], [x[:, 1:] for x in nodes]
     u = np.arange(stride) / stride
     steps = _hermite(start, end, u, h)  # (N, nodes - 1, stride, 3)
-    out = np.concatenate([steps.reshape(len(steps), -1, 3), nodes[0][:, -1:]], axis=1)
+    n, segments, per, _ = steps.shape
+    out = np.concatenate([steps.reshape(n, segments * per, 3), nodes[0][:, -1:]], axis=1)
     return out[:, :n_steps]
 
 
