@@ -89,6 +89,10 @@ def test_epoch_second_queries_are_checked_to_the_grid_not_to_a_second(predictor,
     end = t[0] + predictor.horizon
     f = predictor.predict(t, obs[:20], [end - predictor.dt, end], seed=0)
     assert f.mean.shape == (2, 3)
+    on_grid = t[0] + np.arange(20, predictor.n_steps) * predictor.dt  # rounded at 1.7e9 s
+    q = predictor.checker.query(t, obs[:20], on_grid)
+    np.testing.assert_array_equal(q.step, np.arange(20, predictor.n_steps))
+    assert not q.frac.any()  # each time is its grid step, not a 1e-4 blend with the next
     with pytest.raises(ValueError, match="past the horizon"):
         predictor.predict(t, obs[:20], [end + 0.1 * predictor.dt])
 

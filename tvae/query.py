@@ -60,10 +60,12 @@ class QueryChecker:
         the next step (linear interpolation)."""
         q = self.pred_times(pred_times, t0, where)
         pos = np.minimum(np.maximum((q - t0) / self.dt, 0.0), self.n_steps - 1.0)  # (K,)
-        # t0 + k·dt computed in floats lands a hair off step k: within 1e-6 of a step is on it
-        step = np.floor(pos + 1e-6)
+        # t0 + k·dt computed in floats lands a hair off step k (a few ulps of t0: at epoch
+        # seconds ~1e-4 of a step): that close to a step is on it
+        snap = 1e-6 + 8 * float(np.spacing(abs(t0))) / self.dt
+        step = np.floor(pos + snap)
         frac = pos - step
-        frac = np.where(frac < 1e-6, 0.0, frac)  # [0, 1); 0 on a step (the last one included)
+        frac = np.where(frac < snap, 0.0, frac)  # [0, 1); 0 on a step (the last one included)
         step = step.astype(np.int64)
         return q, step, frac
 
