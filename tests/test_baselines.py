@@ -136,6 +136,38 @@ def test_lstm_rollout_shapes_feeds_the_past_and_is_seeded():
     torch.testing.assert_close(a, c)
 
 
+@pytest.mark.parametrize("layers, cell_rows", [(1, 512), (2, 512), (2, 0)])
+def test_lstm_rollout_steps_equal_the_lstm_run_one_step_at_a_time(layers, cell_rows,
+                                                                  monkeypatch):
+    """Up to CELL_ROWS rows the recursion runs the LSTM's layers as cells sharing its
+    weights, beyond it nn.LSTM: either way each step equals nn.LSTM on a length-1 sequence."""
+    import tvae.nets.lstm
+
+    monkeypatch.setattr(tvae.nets.lstm, "CELL_ROWS", cell_rows)
+    torch.manual_seed(0)
+    net = RecurrentForecaster(LSTMConfig(n_steps=20, dim=3, dt=0.01, loc=(0, 0, 0),
+                                         scale=(1, 1, 1), hidden_size=8,
+                                         num_layers=layers)).eval()
+    values, given = _lstm_batch(torch.randn(2, 20, 3), 5)
+    got = net.sample(values, given, 4, torch.Generator().manual_seed(1))
+    # by hand with nn.LSTM itself: the given steps in one call, then one step at a time
+    with torch.no_grad():
+        x = net._shifted_inputs(values, given).repeat(4, 1, 1)  # (S·B, T, D+1)
+        gen = torch.Generator().manual_seed(1)
+        eps = torch.randn((4, 1, 20, 3), generator=gen).expand(-1, 2, -1, -1).flatten(0, 1)
+        noise = torch.exp(0.5 * net.log_noise) * eps
+        h, state = net.lstm(x[:, :6])
+        out = torch.empty(8, 20, 3)
+        out[:, :6] = net._predict(x[:, :6], h) + noise[:, :6]
+        for t in range(6, 20):
+            inp = torch.cat([out[:, t - 1], torch.ones(8, 1)], dim=-1)
+            h, state = net.lstm(inp[:, None], state)
+            out[:, t] = net._predict(inp, h[:, 0]) + noise[:, t]
+    torch.testing.assert_close(got, net.scaler.inverse(out).unflatten(0, (4, 2)),
+                               rtol=1e-5, atol=1e-6)
+    assert not any(p.is_meta for p in net.parameters())  # the cells borrowed, not replaced
+
+
 @pytest.fixture(scope="module")
 def lstm_run(tmp_path_factory):
     from tests.conftest import compose_config

@@ -19,6 +19,8 @@ from torch import nn
 from tvae.forecaster import ForecasterConfig
 from tvae.nets.common import Standardizer, gaussian_nll
 
+CELL_ROWS = 512  # up to this many rows (samples × trajectories), recursion steps by cells
+
 
 @dataclass(frozen=True)
 class LSTMConfig(ForecasterConfig):
@@ -89,12 +91,41 @@ class RecurrentForecaster(nn.Module):
         known = min(int(last.min()) + 2, T)  # inputs of steps < known need no feedback
         h, state = self.lstm(x[:, :known])
         out[:, :known] = self._predict(x[:, :known], h) + noise[:, :known]
+        step = self._stepper(state, len(x))
         for t in range(known, T):
             fed = torch.cat([out[:, t - 1], torch.ones_like(out[:, t - 1, :1])], dim=-1)
             inp = torch.where((t - 1 > last)[:, None], fed, x[:, t])  # (S·B, D+1)
-            h, state = self.lstm(inp[:, None], state)
-            out[:, t] = self._predict(inp, h[:, 0]) + noise[:, t]
+            out[:, t] = self._predict(inp, step(inp)) + noise[:, t]
         return self.scaler.inverse(out).unflatten(0, (n_samples, batch))
+
+    def _stepper(self, state: tuple[torch.Tensor, torch.Tensor], rows: int):
+        """One recursion step from the LSTM's (L, N, H) state: input (N, D+1) → the top
+        layer's output (N, H), keeping the state. Up to CELL_ROWS rows through the layers as
+        LSTMCells sharing the LSTM's parameters (half the cost of a length-1 nn.LSTM call at
+        30 rows, 30 × 128 measured); beyond, nn.LSTM, whose fused kernel is then faster."""
+        if rows > CELL_ROWS:
+            current = [state]
+
+            def lstm_step(inp: torch.Tensor) -> torch.Tensor:
+                h, current[0] = self.lstm(inp[:, None], current[0])
+                return h[:, 0]
+            return lstm_step
+        cells = []
+        for k in range(self.lstm.num_layers):
+            width = self.lstm.input_size if k == 0 else self.lstm.hidden_size
+            cell = nn.LSTMCell(width, self.lstm.hidden_size, device="meta")  # no allocation
+            for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
+                setattr(cell, name, getattr(self.lstm, f"{name}_l{k}"))
+            cells.append(cell)
+        layers = [(state[0][k], state[1][k]) for k in range(len(cells))]
+
+        def cell_step(inp: torch.Tensor) -> torch.Tensor:
+            top = inp
+            for k, cell in enumerate(cells):
+                layers[k] = cell(top, layers[k])
+                top = layers[k][0]
+            return top
+        return cell_step
 
     def _predict(self, inputs: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         """Next position = previous input position + a learned increment (standardised)."""
