@@ -32,8 +32,11 @@ def postgres_server() -> Iterator[str]:
     """Start a server, yield its SQLAlchemy URL (psycopg 3), always stop and delete it after."""
     bindir = server_binaries()
     if bindir is None:
-        pytest.skip("no PostgreSQL server binaries (initdb, pg_ctl) on PATH or in "
-                    "/usr/lib/postgresql/*/bin")
+        why = "no PostgreSQL server binaries (initdb, pg_ctl) on PATH or in " \
+              "/usr/lib/postgresql/*/bin"
+        if os.environ.get("CI"):  # CI must exercise the real server, not skip it
+            pytest.fail(f"{why}; CI needs them (Debian: postgresql-15)")
+        pytest.skip(why)
     as_user = ["runuser", "-u", "nobody", "--"] if os.geteuid() == 0 else []
     # a short path under /tmp: the socket path must stay under ~100 characters, and nobody
     # cannot enter pytest's root-only tmp folders

@@ -97,6 +97,8 @@ class _Coverage:
 
     def __init__(self, config: dict[str, Any], state: dict[str, Any], flights: Flights,
                  given: Sequence[int], n_samples: int, seed: int, repeats: int) -> None:
+        if not flights:
+            raise CalibrationError("calibration needs validation flights, and there are none")
         self.config, self.state = config, state
         self.n_samples, self.repeats = int(n_samples), int(repeats)
         if self.repeats < 1:
@@ -140,8 +142,6 @@ def fit_temperature(config: dict[str, Any], state: dict[str, Any], flights: Flig
                     seed: int = 0, repeats: int = 8) -> Calibration:
     """The τ whose per-axis ±1σ validation coverage is closest to nominal (CalibrationError if
     no τ in [TAU_MIN, TAU_MAX] reaches it: the message gives the range reached)."""
-    if not flights:
-        raise CalibrationError("calibration needs validation flights, and there are none")
     cover = _Coverage(config, state, flights, given, n_samples, seed, repeats)
     tau0 = float(config[KEY])
     before = cover(tau0)
@@ -189,8 +189,6 @@ def set_temperature(config: dict[str, Any], state: dict[str, Any], flights: Flig
                     n_samples: int = 30, seed: int = 0, repeats: int = 8) -> Calibration:
     """No fit: τ set by hand, with the validation coverage before and after, measured as
     `fit_temperature` does."""
-    if not flights:
-        raise CalibrationError("calibration needs validation flights, and there are none")
     if not 0 < float(temperature) < float("inf"):
         raise CalibrationError(f"temperature must be a positive number, got {temperature}")
     cover = _Coverage(config, state, flights, given, n_samples, seed, repeats)

@@ -129,16 +129,11 @@ class Predictor:
         """Forecasts for checked queries: sample the needed grid steps, interpolate, check.
         `pre`: a streaming session's TVAE sampler and the first-layer pre-activations it
         computed with it (the rest of the path must be that sampler's too)."""
-        if len(queries) == 1:  # the control-loop case: no stacking
-            q = queries[0]
-            steps = q.step if not q.frac.any() else np.union1d(q.step, q.step[q.frac > 0] + 1)
-            values, mask, span = q.values[None], q.mask[None], q.span
-        else:
-            steps = np.concatenate([np.concatenate([q.step, q.step[q.frac > 0] + 1])
-                                    for q in queries])
-            values = np.stack([q.values for q in queries])
-            mask = np.stack([q.mask for q in queries])
-            span = (min(q.span[0] for q in queries), max(q.span[1] for q in queries))
+        steps = np.concatenate([np.concatenate([q.step, q.step[q.frac > 0] + 1])
+                                for q in queries])
+        values = np.stack([q.values for q in queries])  # (B, T, D)
+        mask = np.stack([q.mask for q in queries])  # (B, T)
+        span = (min(q.span[0] for q in queries), max(q.span[1] for q in queries))
         if not (steps[1:] > steps[:-1]).all():
             steps = np.unique(steps)  # (R,) sorted distinct
         with torch.inference_mode():

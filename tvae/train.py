@@ -169,8 +169,9 @@ def _calibrate(cfg: DictConfig, trainer: L.Trainer, model: ForecastModule, datam
     if not best:
         return out
     tau = read_checkpoint(best)["hyper_parameters"]["config"][KEY]
-    model.forecaster = with_temperature(model.forecaster, model.kind, tau)
-    model.hparams["config"] = model.forecaster.config.to_dict()
+    if tau != model.forecaster.config.latent_temperature:
+        model.forecaster = with_temperature(model.forecaster, model.kind, tau)
+        model.hparams["config"] = model.forecaster.config.to_dict()
     return out
 
 

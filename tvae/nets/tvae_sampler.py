@@ -89,7 +89,6 @@ class TVAESampler:
         self.w_out = self.w_rows.t().contiguous() if self.fold else self.w_rows.t()  # (W, T·D)
         self.b_out = b_out.to(dtype)
         self.packed = _packed(self.w_rows, self.b_out) if dtype == torch.bfloat16 else None
-        self._unit_consts = torch.stack([self.loc, self.scale])  # (2, T·D), gathered together
         self.noise_var = net.noise_var.detach().cpu().numpy().astype(np.float64)  # (D,)
 
     # --- the encoder side: once per trajectory ------------------------------------------------
@@ -173,8 +172,8 @@ class TVAESampler:
             y = torch.addmm(self.b_out.index_select(0, units).float(), h.flatten(0, 1).float(),
                             self.w_rows.index_select(0, units).float().t())
             if not self.fold:
-                loc, scale = self._unit_consts.index_select(1, units)
-                y = torch.addcmul(loc, y, scale)
+                y = torch.addcmul(self.loc.index_select(0, units), y,
+                                  self.scale.index_select(0, units))
         return y.view(*h.shape[:2], n, self.dim)  # (S·B, n·D) → (S, B, n, D)
 
     def sample_latents(self, summary: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
