@@ -10,6 +10,7 @@ does to velocity and spin is in `tvae.physics.bounce`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -168,9 +169,6 @@ def _integrate(
     if bounced is not None:
         bounces += np.broadcast_to(bounced, batch).reshape(-1)
     lowest_table = float(rows.table_z.max())  # below it some row may have reached its table
-    # secant steps placing a contact: two suffice step by step (and keep the simulation what
-    # it always was, bit for bit); a strided step needs four for ~1e-6 m
-    refinements = 2 if stride == 1 else 4
     contacts = []  # (node, rows, contact fraction, contact position, v and a before, after)
     for j in range(n_nodes):
         acc = _acceleration(vel, rows, lift)
@@ -184,9 +182,9 @@ def _integrate(
             if hit.any():
                 idx = np.flatnonzero(hit)
                 new_pos[idx], new_vel[idx], spin_out, contact = _bounce_step(
-                    pos[idx], vel[idx], new_pos[idx, 2], None if spin is None else spin[idx],
-                    _take(h, idx), rows.take(idx), None if lift is None else lift[idx],
-                    refinements)
+                    (pos[idx], vel[idx], acc[idx]), (new_pos[idx], new_vel[idx]),
+                    None if spin is None else spin[idx], _take(h, idx), rows.take(idx),
+                    None if lift is None else lift[idx], stride == 1)
                 if spin_out is not None:
                     spin = np.zeros_like(pos) if spin is None else spin
                     spin[idx] = spin_out
@@ -210,23 +208,41 @@ def _take(values: np.ndarray | float, rows: np.ndarray) -> np.ndarray | float:
 
 
 def _bounce_step(
-    pos: np.ndarray, vel: np.ndarray, free_z: np.ndarray, spin: np.ndarray | None,
-    h: np.ndarray, rows: _Rows, lift: np.ndarray | None, refinements: int,
+    start: tuple[np.ndarray, ...], free: tuple[np.ndarray, np.ndarray], spin: np.ndarray | None,
+    h: np.ndarray, rows: _Rows, lift: np.ndarray | None, by_rk4: bool,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, tuple[np.ndarray, ...]]:
     """A step of length h (a float or (R, 1)) in which the ball reaches the table: fly to the
-    contact (found by linear interpolation of z between the step's start and `free_z`, its
-    end height had there been no table, then `refinements` secant steps), bounce, fly the
-    rest of it.
+    contact, bounce, fly the rest of it. start: the step's initial position, velocity and
+    acceleration (R, 3); free: its end position and velocity had there been no table.
+
+    The contact is found by linear interpolation of z between the step's ends, then secant
+    steps from the start: `by_rk4`, two of RK4 from the start (step by step: the simulation's
+    contact, bit for bit what it always was); else four on the step's quintic Hermite
+    interpolant (the strided integrator's positions between nodes are that interpolant
+    anyway: ~1e-6 m, for a fraction of the cost).
 
     Returns the end state, the spin after the bounce and the contact: (fraction of h,
     position, velocity and acceleration before the bounce, and after it)."""
+    pos, vel, acc = start
     z0 = pos[:, 2] - rows.table_z
-    frac = z0 / (z0 - (free_z - rows.table_z))
+    frac = z0 / (z0 - (free[0][:, 2] - rows.table_z))
+    if by_rk4:
+        refinements = 2
+
+        def height(f: np.ndarray) -> np.ndarray:
+            return _rk4(pos, vel, f[:, None] * h, rows, lift, acc)[0][:, 2]
+    else:
+        refinements = 4
+        ends = [x[:, 2:] for x in start], [x[:, 2:] for x in (
+            *free, _acceleration(free[1], rows, lift))]
+
+        def height(f: np.ndarray) -> np.ndarray:
+            return _hermite(*ends, _quintic_basis(f[:, None]), h)[:, 0, 0]
     for _ in range(refinements):  # secant steps between the step start and the estimate
-        z_f = _rk4(pos, vel, frac[:, None] * h, rows, lift)[0][:, 2] - rows.table_z
+        z_f = height(frac) - rows.table_z
         frac = np.clip(frac * z0 / np.where(z0 != z_f, z0 - z_f, 1.0), 0.0, 1.0)
     hc = frac[:, None] * h
-    cpos, v_in = _rk4(pos, vel, hc, rows, lift)
+    cpos, v_in = _rk4(pos, vel, hc, rows, lift, acc)
     cpos[:, 2] = rows.table_z
     v_out, spin_out = rebound(v_in, spin, rows.bounce, rows.friction, rows.radius)
     lift_out = rows.lift(spin_out)
@@ -275,22 +291,29 @@ def _quintic_basis(u: np.ndarray) -> np.ndarray:
                      -4 * u3 + 7 * u4 - 3 * u5, 0.5 * (u3 - 2 * u4 + u5)], axis=-1)
 
 
-def _hermite(start, end, u, length):
-    """Positions (..., n, 3) at u (n,) or (..., n) ∈ [0, 1] between states (position,
-    velocity, acceleration: each (..., 3)) `length` seconds apart ((...) broadcastable to
-    (..., 1)): quintic Hermite, exact for motions of degree ≤ 5 in time, so the strided
-    integrator's error between its nodes is O(h⁶)."""
+@functools.lru_cache(maxsize=8)
+def _grid_basis(stride: int) -> np.ndarray:
+    """The quintic weights (stride, 6) of a strided step's grid points (computed once)."""
+    weights = _quintic_basis(np.arange(stride) / stride)
+    weights.flags.writeable = False
+    return weights
+
+
+def _hermite(start, end, weights, length):
+    """Positions (..., n, 3) between states (position, velocity, acceleration: each
+    (..., 3)) `length` seconds apart ((...) broadcastable to (..., 1)), with weights
+    (n, 6) or (..., n, 6) of `_quintic_basis`: quintic Hermite, exact for motions of degree ≤ 5
+    in time, so the strided integrator's error between its nodes is O(h⁶)."""
     (p0, v0, a0), (p1, v1, a1) = start, end
     x = np.stack([p0, length * v0, length**2 * a0, p1, length * v1, length**2 * a1], axis=-2)
-    return _quintic_basis(u) @ x  # (..., n, 6) @ (..., 6, 3)
+    return weights @ x  # (..., n, 6) @ (..., 6, 3)
 
 
 def _hermite_grid(nodes, n_steps, stride, h):
     """States (position, velocity, acceleration: each (N, nodes, 3)) every h ((N, 1, 1) or
     (1, 1, 1)) → (N, n_steps, 3) positions every h / stride."""
     start, end = [x[:, :-1] for x in nodes], [x[:, 1:] for x in nodes]
-    u = np.arange(stride) / stride
-    steps = _hermite(start, end, u, h)  # (N, nodes - 1, stride, 3)
+    steps = _hermite(start, end, _grid_basis(stride), h)  # (N, nodes - 1, stride, 3)
     n, segments, per, _ = steps.shape
     out = np.concatenate([steps.reshape(n, segments * per, 3), nodes[0][:, -1:]], axis=1)
     return out[:, :n_steps]
@@ -306,7 +329,8 @@ def _patch_contact(out, nodes, j, rows, contact, stride, h):
     before = s < f
     u_in = np.where(before, s / np.maximum(f, 1e-12), 0.0)  # (R, n)
     u_out = np.where(before, 0.0, (s - f) / np.maximum(1 - f, 1e-12))
-    first = _hermite([x[rows, j] for x in nodes], (cpos, v_in, a_in), u_in, f * h)
-    second = _hermite((cpos, v_out, a_out), [x[rows, j + 1] for x in nodes], u_out,
-                      (1 - f) * h)
+    first = _hermite([x[rows, j] for x in nodes], (cpos, v_in, a_in), _quintic_basis(u_in),
+                     f * h)
+    second = _hermite((cpos, v_out, a_out), [x[rows, j + 1] for x in nodes],
+                      _quintic_basis(u_out), (1 - f) * h)
     out[rows[:, None], i[None, :]] = np.where(before[..., None], first, second)
