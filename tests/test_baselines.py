@@ -1,5 +1,6 @@
 """The two baselines: recursive LSTM and physics, behind the same predictor contract."""
 
+import math
 import subprocess
 import sys
 import textwrap
@@ -134,6 +135,29 @@ def test_lstm_rollout_shapes_feeds_the_past_and_is_seeded():
     changed[:, 10:] += 100.0
     c = net.sample(changed, given, 4, torch.Generator().manual_seed(1))
     torch.testing.assert_close(a, c)
+
+
+def test_lstm_scores_only_steps_that_follow_an_observation_and_needs_one():
+    """A window's first observation has no past: it is not scored (nor, so, is a window
+    with one observation), and the roll-out refuses a trajectory with none."""
+    torch.manual_seed(0)
+    net = RecurrentForecaster(LSTMConfig(n_steps=12, dim=3, dt=0.01, loc=(0, 0, 0),
+                                         scale=(1, 1, 1), hidden_size=8))
+    values = torch.randn(2, 12, 3)
+    mask = torch.zeros(2, 12, dtype=torch.bool)
+    mask[:, 3] = True  # one observation each
+    batch = {"values": values, "mask": mask, "cut": torch.tensor([12, 12])}
+    assert net.loss_terms(batch)["loss"].item() == 0.0
+    mask[0, 7] = True  # a second one: its step is scored, from the first as its past
+    loss = net.loss_terms(batch)["loss"]
+    inputs = net._shifted_inputs(values, mask)
+    y_hat = net._predict(inputs, net.lstm(inputs)[0])[0, 7]
+    var = torch.exp(net.log_noise)
+    expected = 0.5 * ((values[0, 7] - y_hat) ** 2 / var + net.log_noise + math.log(2 * math.pi))
+    torch.testing.assert_close(loss, expected.sum() / 2)
+    mask[1] = False
+    with pytest.raises(ValueError, match="at least 1 observation"):
+        net.sample(values, mask, 4)
 
 
 @pytest.mark.parametrize("layers, cell_rows", [(1, 512), (2, 512), (2, 0)])

@@ -3,7 +3,8 @@
 Shapes: B trajectories, S samples, T grid steps, D dimensions. Positions in and out in data
 units; standardised inside. Step t's input is the observation at t-1 and its mask flag (zeros
 with flag 0 when unobserved, and before the first step); its output, added to that input, is
-the prediction of step t.
+the prediction of step t. Steps up to a trajectory's first observation have no past to be
+predicted from: they are neither trained nor predictions (it needs one given observation).
 At prediction time the given observations are fed as in training; after the last one the model
 feeds back its own prediction plus Gaussian noise at the learned noise scale, one step at a time:
 the recursion whose errors accumulate, which is what this baseline is here to show.
@@ -35,7 +36,7 @@ class LSTMConfig(ForecasterConfig):
 
 class RecurrentForecaster(nn.Module):
     Config = LSTMConfig
-    min_observations = 0
+    min_observations = 1  # it predicts each step from the ones before
 
     def __init__(self, config: LSTMConfig) -> None:
         super().__init__()
@@ -56,12 +57,18 @@ class RecurrentForecaster(nn.Module):
         return torch.cat([torch.zeros_like(x[:, :1]), x[:, :-1]], dim=1)
 
     def loss_terms(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Teacher-forced Gaussian NLL of every observed step of the window, per trajectory."""
+        """Teacher-forced Gaussian NLL of every observed step of the window that follows an
+        observed one, per trajectory.
+
+        A window's first observation has no past to be predicted from: its error is the spread
+        of launch positions (~1 m), not a step's (~1 cm). Scored with the rest, it dominated
+        the learned one-step noise (5x too wide: the roll-outs' noise) and the gradients."""
         values, mask = batch["values"], batch["mask"]
         inputs = self._shifted_inputs(values, mask)
         h, _ = self.lstm(inputs)
         y_hat = self._predict(inputs, h)  # (B, T, D), standardised
-        nll = gaussian_nll(y_hat, self.scaler.forward(values), self.log_noise, mask).mean()
+        follows = mask & (mask.cumsum(1) > 1)  # (B, T): observed, after an observed step
+        nll = gaussian_nll(y_hat, self.scaler.forward(values), self.log_noise, follows).mean()
         return {"loss": nll, "nll": nll}
 
     @torch.no_grad()
@@ -80,6 +87,9 @@ class RecurrentForecaster(nn.Module):
         With a generator every trajectory gets the same step noise (see `Forecaster.sample`).
         """
         batch, T = mask.shape
+        if not mask.any(1).all():
+            raise ValueError("the LSTM needs at least 1 observation: it predicts each step "
+                             "from the ones before")
         steps = torch.arange(T, device=mask.device)
         last = torch.where(mask, steps, -1).max(dim=1).values.repeat(n_samples)  # (S·B,)
         x = self._shifted_inputs(values, mask).repeat(n_samples, 1, 1)  # (S·B, T, D+1)
