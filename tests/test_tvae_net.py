@@ -230,6 +230,22 @@ def test_bfloat16_sampler_is_the_same_model_to_its_rounding_with_or_without_pack
     assert "_samplers" not in copy.deepcopy(net).__dict__  # caches are not copied
 
 
+def test_bfloat16_without_native_products_warns_that_it_is_slower(monkeypatch):
+    import warnings
+
+    import tvae.nets.tvae_sampler as sampler_module
+
+    net = _net().eval()
+    monkeypatch.setattr(sampler_module, "_packed", lambda weight, bias: None)
+    with pytest.warns(RuntimeWarning, match="no native bfloat16 products"):
+        net.sampler(torch.bfloat16)
+    monkeypatch.setattr(sampler_module, "_packed", lambda weight, bias: object())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sampler_module.TVAESampler(net, torch.bfloat16)  # packed: nothing to say
+        sampler_module.TVAESampler(net, torch.float32)
+
+
 def test_a_built_sampler_is_a_frozen_copy_and_the_next_one_sees_the_change():
     """Every tensor of a sampler is a copy: an in-place update of the module (training)
     changes the module's next sampler, never one already handed out."""

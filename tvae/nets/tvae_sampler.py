@@ -21,6 +21,7 @@ Shapes: B trajectories, S samples, T grid steps, D dimensions, Z latent size, R 
 from __future__ import annotations
 
 import math
+import warnings
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -89,6 +90,11 @@ class TVAESampler:
         self.w_out = self.w_rows.t().contiguous() if self.fold else self.w_rows.t()  # (W, T·D)
         self.b_out = b_out.to(dtype)
         self.packed = _packed(self.w_rows, self.b_out) if dtype == torch.bfloat16 else None
+        if dtype == torch.bfloat16 and self.packed is None and w_rows.device.type == "cpu":
+            warnings.warn("this CPU has no native bfloat16 products (oneDNN finds neither "
+                          "AVX-512 BF16 nor AMX): the bfloat16 decoder is emulated, slower "
+                          "than float32 here; load the predictor with dtype='float32'",
+                          RuntimeWarning, stacklevel=2)
         self.noise_var = net.noise_var.detach().cpu().numpy().astype(np.float64)  # (D,)
 
     # --- the encoder side: once per trajectory ------------------------------------------------
