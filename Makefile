@@ -40,12 +40,15 @@ test-py:
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
+# The LSTM's training: 100 epochs (its epoch costs ~5x a TVAE epoch on CPU), the checkpoint and
+# early stopping on its validation roll-out error (its loss is the teacher-forced one-step NLL).
+LSTM    := model=lstm trainer.max_epochs=100 callbacks.model_checkpoint.monitor=val/err_mean
+
 # the paper's simulated comparison: train the four models and the paper's physics variant,
 # then one table + figures.
-# The LSTM gets 100 epochs (its recursive validation makes an epoch ~5x a TVAE epoch on CPU).
 paper-sim: $(STAMP)
 	$(BIN)/tvae-train -m experiment=paper_sim model=tvae,tvae_ci,physics,physics_paper $(ARGS)
-	$(BIN)/tvae-train experiment=paper_sim model=lstm trainer.max_epochs=100 $(ARGS)
+	$(BIN)/tvae-train experiment=paper_sim $(LSTM) $(ARGS)
 	$(BIN)/tvae-compare experiment_tag=paper_sim
 
 # the MPI recordings: four models + a TVAE trained with missing/outlier augmentation; the
@@ -54,7 +57,7 @@ real-mpi: $(STAMP)
 	$(BIN)/tvae-train -m experiment=real_mpi model=tvae,tvae_ci,physics $(ARGS)
 	$(BIN)/tvae-train experiment=real_mpi model=tvae data.missing_rate=0.2 \
 	  data.outlier_rate=0.02 +tags.variant=tvae_aug $(ARGS)
-	$(BIN)/tvae-train experiment=real_mpi model=lstm trainer.max_epochs=100 $(ARGS)
+	$(BIN)/tvae-train experiment=real_mpi $(LSTM) $(ARGS)
 	$(BIN)/tvae-compare experiment_tag=real_mpi data=real \
 	  "robustness=[[0,0],[0.1,0],[0.3,0],[0,0.01],[0,0.05]]"
 
@@ -87,7 +90,7 @@ sim2real-cv: $(STAMP)
 	$(call CV,cv,tvae_sim2real,experiment=sim2real)
 	$(call CV,cv,tvae,experiment=real_mpi model=tvae)
 	$(call CV,cv,physics,experiment=real_mpi model=physics)
-	$(call CV,cv,lstm,experiment=real_mpi model=lstm trainer.max_epochs=100)
+	$(call CV,cv,lstm,experiment=real_mpi $(LSTM))
 	$(BIN)/tvae-compare $(call RESULTS,cv,lstm) reference=physics 'hydra.run.dir=$(S2R)/cv/compare'
 
 # The data-size curve: the same cross-validation, training on 10 / 25 / 50 % of each fold's

@@ -160,33 +160,49 @@ def test_lstm_scores_only_steps_that_follow_an_observation_and_needs_one():
         net.sample(values, mask, 4)
 
 
-@pytest.mark.parametrize("layers, cell_rows", [(1, 512), (2, 512), (2, 0)])
+@pytest.mark.parametrize("layers, cell_rows, differences",
+                         [(1, 512, False), (2, 512, False), (2, 0, False), (1, 512, True),
+                          (2, 0, True)])
 def test_lstm_rollout_steps_equal_the_lstm_run_one_step_at_a_time(layers, cell_rows,
-                                                                  monkeypatch):
+                                                                  differences, monkeypatch):
     """Up to CELL_ROWS rows the recursion runs the LSTM's layers as cells sharing its
-    weights, beyond it nn.LSTM: either way each step equals nn.LSTM on a length-1 sequence."""
+    weights, beyond it nn.LSTM: either way each step equals nn.LSTM on a length-1 sequence,
+    fed (with difference inputs) the difference of its input from the previous one."""
     import tvae.nets.lstm
 
     monkeypatch.setattr(tvae.nets.lstm, "CELL_ROWS", cell_rows)
     torch.manual_seed(0)
     net = RecurrentForecaster(LSTMConfig(n_steps=20, dim=3, dt=0.01, loc=(0, 0, 0),
-                                         scale=(1, 1, 1), hidden_size=8,
-                                         num_layers=layers)).eval()
+                                         scale=(1, 1, 1), hidden_size=8, num_layers=layers,
+                                         difference_input=differences)).eval()
     values, given = _lstm_batch(torch.randn(2, 20, 3), 5)
+    given[0, 2] = False  # a missing given step: no difference across it
     got = net.sample(values, given, 4, torch.Generator().manual_seed(1))
     # by hand with nn.LSTM itself: the given steps in one call, then one step at a time
     with torch.no_grad():
-        x = net._shifted_inputs(values, given).repeat(4, 1, 1)  # (S·B, T, D+1)
+        m = given.float()[..., None]
+        fed = torch.cat([torch.zeros(2, 1, 4), torch.cat([values * m, m], -1)[:, :-1]], 1)
+        fed = fed.repeat(4, 1, 1)  # (S·B, T, D+1): observation t-1 and its flag
         gen = torch.Generator().manual_seed(1)
         eps = torch.randn((4, 1, 20, 3), generator=gen).expand(-1, 2, -1, -1).flatten(0, 1)
         noise = torch.exp(0.5 * net.log_noise) * eps
-        h, state = net.lstm(x[:, :6])
         out = torch.empty(8, 20, 3)
-        out[:, :6] = net._predict(x[:, :6], h) + noise[:, :6]
+
+        def features(t):  # step t's input from the fed positions
+            if not differences:
+                return fed[:, t]
+            prev = fed[:, t - 1] if t > 0 else torch.zeros(8, 4)
+            both = fed[:, t, 3:] * prev[:, 3:]
+            return torch.cat([fed[:, t], (fed[:, t, :3] - prev[:, :3]) * both * 10.0, both], -1)
+
+        x = torch.stack([features(t) for t in range(6)], 1)
+        h, state = net.lstm(x)
+        out[:, :6] = x[..., :3] + net.out(h) + noise[:, :6]
         for t in range(6, 20):
-            inp = torch.cat([out[:, t - 1], torch.ones(8, 1)], dim=-1)
+            fed[:, t] = torch.cat([out[:, t - 1], torch.ones(8, 1)], dim=-1)
+            inp = features(t)
             h, state = net.lstm(inp[:, None], state)
-            out[:, t] = net._predict(inp, h[:, 0]) + noise[:, t]
+            out[:, t] = inp[:, :3] + net.out(h[:, 0]) + noise[:, t]
     torch.testing.assert_close(got, net.scaler.inverse(out).unflatten(0, (4, 2)),
                                rtol=1e-5, atol=1e-6)
     assert not any(p.is_meta for p in net.parameters())  # the cells borrowed, not replaced

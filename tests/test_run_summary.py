@@ -74,7 +74,7 @@ _DATA_PARAMS = {"data", "n_train_flights", "missing_rate", "outlier_rate", "rota
      {"model_kind": "tvae_ci", "latent_dim": "8", "encoder_hidden": "512-128",
       "decoder_hidden": "32", "decoder_out_hidden": "64"}),
     (["model=lstm", "model.config.num_layers=2"],
-     {"model_kind": "lstm", "lstm_hidden": "16", "lstm_layers": "2"}),
+     {"model_kind": "lstm", "lstm_hidden": "16", "lstm_layers": "2", "lstm_differences": "True"}),
     (["model=physics"], {"model_kind": "physics"}),
 ])
 def test_each_kind_gets_its_own_sizes(make_cfg, overrides, expected):

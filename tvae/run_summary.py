@@ -32,6 +32,7 @@ _SIZE_FIELDS = {
     "decoder_out_hidden": "decoder_out_hidden",
     "lstm_hidden": "hidden_size",
     "lstm_layers": "num_layers",
+    "lstm_differences": "difference_input",
 }
 _AUGMENTATION = ("missing_rate", "outlier_rate", "rotation_deg", "translation")
 SUMMARY_PARAMS = ("model_kind", *_SIZE_FIELDS, "data", "n_train_flights", *_AUGMENTATION)

@@ -7,8 +7,9 @@ _target_: tvae.models.ForecastModule
 _convert_: all
 kind: lstm
 config:                   # tvae.nets.lstm.LSTMConfig
-  hidden_size: 128
+  hidden_size: 64         # the paper's size
   num_layers: 1
+  difference_input: true  # each step also sees its input's difference from the previous one
 optimizer:
   _target_: torch.optim.Adam
   _partial_: true

@@ -23,10 +23,19 @@ from tvae.nets.common import Standardizer, gaussian_nll
 CELL_ROWS = 512  # up to this many rows (samples × trajectories), recursion steps by cells
 
 
+DIFFERENCE_SPAN = 0.1  # s: a difference input is the standardised displacement over this time
+
+
 @dataclass(frozen=True)
 class LSTMConfig(ForecasterConfig):
+    """difference_input: each step also gets the difference of its input from the previous
+    one (as a displacement over DIFFERENCE_SPAN, with a flag: both inputs observed). A
+    velocity from ~1 cm-noisy absolute positions takes the LSTM many epochs to learn to form;
+    given the differences, it filters them. Off for checkpoints saved without it."""
+
     hidden_size: int = 128
     num_layers: int = 1
+    difference_input: bool = False
 
     def validate(self) -> None:
         for name in ("hidden_size", "num_layers"):
@@ -43,18 +52,31 @@ class RecurrentForecaster(nn.Module):
         self.config = config
         self.n_steps, self.dim = config.n_steps, config.dim
         self.scaler = Standardizer(config.dim, config.loc, config.scale)
-        self.lstm = nn.LSTM(config.dim + 1, config.hidden_size, config.num_layers,
-                            batch_first=True)
+        self.differences = config.difference_input
+        self.diff_gain = DIFFERENCE_SPAN / config.dt
+        width = (config.dim + 1) * (2 if self.differences else 1)
+        self.lstm = nn.LSTM(width, config.hidden_size, config.num_layers, batch_first=True)
         self.out = nn.Linear(config.hidden_size, config.dim)
         # one-step noise starts at ~5 % of the data's std: a step moves a few per cent of it,
         # and Adam would need thousands of steps to walk the log-variance down from 0
         self.log_noise = nn.Parameter(torch.full((config.dim,), -6.0))
 
     def _shifted_inputs(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """(B, T, D), (B, T) → (B, T, D+1): step t holds observation t-1 and its flag."""
+        """(B, T, D), (B, T) → (B, T, F): step t holds observation t-1 and its flag (F = D+1),
+        then, with difference inputs, its difference from observation t-2 (F = 2(D+1))."""
         m = mask.to(values.dtype)[..., None]
         x = torch.cat([self.scaler.forward(values) * m, m], dim=-1)
-        return torch.cat([torch.zeros_like(x[:, :1]), x[:, :-1]], dim=1)
+        x = torch.cat([torch.zeros_like(x[:, :1]), x[:, :-1]], dim=1)  # (B, T, D+1)
+        if not self.differences:
+            return x
+        before = torch.cat([torch.zeros_like(x[:, :1]), x[:, :-1]], dim=1)
+        return self._with_difference(x, before)
+
+    def _with_difference(self, x: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
+        """Inputs (..., D+1) and the previous step's → (..., 2(D+1)) with their difference."""
+        both = x[..., self.dim:] * before[..., self.dim:]  # (..., 1): both observed
+        diff = (x[..., :self.dim] - before[..., :self.dim]) * (both * self.diff_gain)
+        return torch.cat([x, diff, both], dim=-1)
 
     def loss_terms(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Teacher-forced Gaussian NLL of every observed step of the window that follows an
@@ -102,9 +124,13 @@ class RecurrentForecaster(nn.Module):
         h, state = self.lstm(x[:, :known])
         out[:, :known] = self._predict(x[:, :known], h) + noise[:, :known]
         step = self._stepper(state, len(x))
+        width = self.dim + 1
+        before = x[:, known - 1, :width]  # the previous step's input (known >= 2)
         for t in range(known, T):
             fed = torch.cat([out[:, t - 1], torch.ones_like(out[:, t - 1, :1])], dim=-1)
-            inp = torch.where((t - 1 > last)[:, None], fed, x[:, t])  # (S·B, D+1)
+            inp = torch.where((t - 1 > last)[:, None], fed, x[:, t, :width])  # (S·B, D+1)
+            if self.differences:
+                inp, before = self._with_difference(inp, before), inp
             out[:, t] = self._predict(inp, step(inp)) + noise[:, t]
         return self.scaler.inverse(out).unflatten(0, (n_samples, batch))
 
