@@ -116,8 +116,7 @@ def test_strided_integration_matches_step_by_step():
 # Computed with the spin-free code before spin and domain randomisation were added: the paper's
 # simulation must stay what it was, bit for bit. STRIDED_SEED_0: the physics baseline's strided
 # integration since its interpolant became quintic Hermite (closer to step by step than the
-# cubic one was; see test_strided_integration_matches_step_by_step) and its contact search
-# runs on that interpolant (1.2e-10 m from the RK4 search's, at (7, 200), after the bounce).
+# cubic one was; see test_strided_integration_matches_step_by_step).
 PAPER_FLIGHTS_SEED_11 = {
     (0, 0): [-0.002107022274588203, 1.3516070036705081, 0.30757123519693186],
     (1, 100): [-0.6693279604962847, 2.1183091138575914, 0.07382310994656772],
@@ -126,7 +125,7 @@ PAPER_FLIGHTS_SEED_11 = {
 }
 STRIDED_SEED_0 = {
     (3, 77): [-1.9334848905293374, 1.0198906289080458, 0.5695006615359722],
-    (7, 200): [-0.8382631600789423, 2.5152232219339945, -0.9687144911387395],
+    (7, 200): [-0.8382631600818813, 2.515223221937471, -0.9687144910166676],
 }
 
 

@@ -169,6 +169,9 @@ def _integrate(
     if bounced is not None:
         bounces += np.broadcast_to(bounced, batch).reshape(-1)
     lowest_table = float(rows.table_z.max())  # below it some row may have reached its table
+    # secant steps placing a contact: two suffice step by step (and keep the simulation what
+    # it always was, bit for bit); a strided step needs four for ~1e-6 m
+    refinements = 2 if stride == 1 else 4
     contacts = []  # (node, rows, contact fraction, contact position, v and a before, after)
     for j in range(n_nodes):
         acc = _acceleration(vel, rows, lift)
@@ -182,9 +185,9 @@ def _integrate(
             if hit.any():
                 idx = np.flatnonzero(hit)
                 new_pos[idx], new_vel[idx], spin_out, contact = _bounce_step(
-                    (pos[idx], vel[idx], acc[idx]), (new_pos[idx], new_vel[idx]),
+                    (pos[idx], vel[idx], acc[idx]), new_pos[idx, 2],
                     None if spin is None else spin[idx], _take(h, idx), rows.take(idx),
-                    None if lift is None else lift[idx], stride == 1)
+                    None if lift is None else lift[idx], refinements)
                 if spin_out is not None:
                     spin = np.zeros_like(pos) if spin is None else spin
                     spin[idx] = spin_out
@@ -208,38 +211,21 @@ def _take(values: np.ndarray | float, rows: np.ndarray) -> np.ndarray | float:
 
 
 def _bounce_step(
-    start: tuple[np.ndarray, ...], free: tuple[np.ndarray, np.ndarray], spin: np.ndarray | None,
-    h: np.ndarray, rows: _Rows, lift: np.ndarray | None, by_rk4: bool,
+    start: tuple[np.ndarray, ...], free_z: np.ndarray, spin: np.ndarray | None, h: np.ndarray,
+    rows: _Rows, lift: np.ndarray | None, refinements: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, tuple[np.ndarray, ...]]:
     """A step of length h (a float or (R, 1)) in which the ball reaches the table: fly to the
-    contact, bounce, fly the rest of it. start: the step's initial position, velocity and
-    acceleration (R, 3); free: its end position and velocity had there been no table.
-
-    The contact is found by linear interpolation of z between the step's ends, then secant
-    steps from the start: `by_rk4`, two of RK4 from the start (step by step: the simulation's
-    contact, bit for bit what it always was); else four on the step's quintic Hermite
-    interpolant (the strided integrator's positions between nodes are that interpolant
-    anyway: ~1e-6 m, for a fraction of the cost).
+    contact (found by linear interpolation of z between the step's start and `free_z`, its
+    end height had there been no table, then `refinements` secant steps), bounce, fly the
+    rest of it. start: the step's initial position, velocity and acceleration (R, 3).
 
     Returns the end state, the spin after the bounce and the contact: (fraction of h,
     position, velocity and acceleration before the bounce, and after it)."""
     pos, vel, acc = start
     z0 = pos[:, 2] - rows.table_z
-    frac = z0 / (z0 - (free[0][:, 2] - rows.table_z))
-    if by_rk4:
-        refinements = 2
-
-        def height(f: np.ndarray) -> np.ndarray:
-            return _rk4(pos, vel, f[:, None] * h, rows, lift, acc)[0][:, 2]
-    else:
-        refinements = 4
-        ends = [x[:, 2:] for x in start], [x[:, 2:] for x in (
-            *free, _acceleration(free[1], rows, lift))]
-
-        def height(f: np.ndarray) -> np.ndarray:
-            return _hermite(*ends, _quintic_basis(f[:, None]), h)[:, 0, 0]
+    frac = z0 / (z0 - (free_z - rows.table_z))
     for _ in range(refinements):  # secant steps between the step start and the estimate
-        z_f = height(frac) - rows.table_z
+        z_f = _rk4(pos, vel, frac[:, None] * h, rows, lift, acc)[0][:, 2] - rows.table_z
         frac = np.clip(frac * z0 / np.where(z0 != z_f, z0 - z_f, 1.0), 0.0, 1.0)
     hc = frac[:, None] * h
     cpos, v_in = _rk4(pos, vel, hc, rows, lift, acc)
