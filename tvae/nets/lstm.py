@@ -114,7 +114,7 @@ class RecurrentForecaster(nn.Module):
                              "from the ones before")
         steps = torch.arange(T, device=mask.device)
         last = torch.where(mask, steps, -1).max(dim=1).values.repeat(n_samples)  # (S·B,)
-        x = self._shifted_inputs(values, mask).repeat(n_samples, 1, 1)  # (S·B, T, D+1)
+        x = self._shifted_inputs(values, mask).repeat(n_samples, 1, 1)  # (S·B, T, F)
         shared = 1 if generator is not None else batch
         eps = torch.randn((n_samples, shared, T, self.dim), generator=generator,
                           device=x.device).expand(-1, batch, -1, -1).flatten(0, 1)  # (S·B, T, D)
