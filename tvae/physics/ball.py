@@ -10,7 +10,6 @@ does to velocity and spin is in `tvae.physics.bounce`.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -277,29 +276,22 @@ def _quintic_basis(u: np.ndarray) -> np.ndarray:
                      -4 * u3 + 7 * u4 - 3 * u5, 0.5 * (u3 - 2 * u4 + u5)], axis=-1)
 
 
-@functools.lru_cache(maxsize=8)
-def _grid_basis(stride: int) -> np.ndarray:
-    """The quintic weights (stride, 6) of a strided step's grid points (computed once)."""
-    weights = _quintic_basis(np.arange(stride) / stride)
-    weights.flags.writeable = False
-    return weights
-
-
-def _hermite(start, end, weights, length):
-    """Positions (..., n, 3) between states (position, velocity, acceleration: each
-    (..., 3)) `length` seconds apart ((...) broadcastable to (..., 1)), with weights
-    (n, 6) or (..., n, 6) of `_quintic_basis`: quintic Hermite, exact for motions of degree ≤ 5
-    in time, so the strided integrator's error between its nodes is O(h⁶)."""
+def _hermite(start, end, u, length):
+    """Positions (..., n, 3) at u (n,) or (..., n) ∈ [0, 1] between states (position,
+    velocity, acceleration: each (..., 3)) `length` seconds apart ((...) broadcastable to
+    (..., 1)): quintic Hermite, exact for motions of degree ≤ 5 in time, so the strided
+    integrator's error between its nodes is O(h⁶)."""
     (p0, v0, a0), (p1, v1, a1) = start, end
     x = np.stack([p0, length * v0, length**2 * a0, p1, length * v1, length**2 * a1], axis=-2)
-    return weights @ x  # (..., n, 6) @ (..., 6, 3)
+    return _quintic_basis(u) @ x  # (..., n, 6) @ (..., 6, 3)
 
 
 def _hermite_grid(nodes, n_steps, stride, h):
     """States (position, velocity, acceleration: each (N, nodes, 3)) every h ((N, 1, 1) or
     (1, 1, 1)) → (N, n_steps, 3) positions every h / stride."""
     start, end = [x[:, :-1] for x in nodes], [x[:, 1:] for x in nodes]
-    steps = _hermite(start, end, _grid_basis(stride), h)  # (N, nodes - 1, stride, 3)
+    u = np.arange(stride) / stride
+    steps = _hermite(start, end, u, h)  # (N, nodes - 1, stride, 3)
     n, segments, per, _ = steps.shape
     out = np.concatenate([steps.reshape(n, segments * per, 3), nodes[0][:, -1:]], axis=1)
     return out[:, :n_steps]
@@ -315,8 +307,7 @@ def _patch_contact(out, nodes, j, rows, contact, stride, h):
     before = s < f
     u_in = np.where(before, s / np.maximum(f, 1e-12), 0.0)  # (R, n)
     u_out = np.where(before, 0.0, (s - f) / np.maximum(1 - f, 1e-12))
-    first = _hermite([x[rows, j] for x in nodes], (cpos, v_in, a_in), _quintic_basis(u_in),
-                     f * h)
-    second = _hermite((cpos, v_out, a_out), [x[rows, j + 1] for x in nodes],
-                      _quintic_basis(u_out), (1 - f) * h)
+    first = _hermite([x[rows, j] for x in nodes], (cpos, v_in, a_in), u_in, f * h)
+    second = _hermite((cpos, v_out, a_out), [x[rows, j + 1] for x in nodes], u_out,
+                      (1 - f) * h)
     out[rows[:, None], i[None, :]] = np.where(before[..., None], first, second)
