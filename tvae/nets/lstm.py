@@ -65,12 +65,8 @@ class RecurrentForecaster(nn.Module):
         """(B, T, D), (B, T) → (B, T, F): step t holds observation t-1 and its flag (F = D+1),
         then, with difference inputs, its difference from observation t-2 (F = 2(D+1))."""
         m = mask.to(values.dtype)[..., None]
-        x = torch.cat([self.scaler.forward(values) * m, m], dim=-1)
-        x = torch.cat([torch.zeros_like(x[:, :1]), x[:, :-1]], dim=1)  # (B, T, D+1)
-        if not self.differences:
-            return x
-        before = torch.cat([torch.zeros_like(x[:, :1]), x[:, :-1]], dim=1)
-        return self._with_difference(x, before)
+        x = _delayed(torch.cat([self.scaler.forward(values) * m, m], dim=-1))  # (B, T, D+1)
+        return self._with_difference(x, _delayed(x)) if self.differences else x
 
     def _with_difference(self, x: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
         """Inputs (..., D+1) and the previous step's → (..., 2(D+1)) with their difference."""
@@ -171,3 +167,8 @@ class RecurrentForecaster(nn.Module):
     def noise_var(self) -> torch.Tensor:
         """Learned one-step noise variance per axis (D,), in data units squared."""
         return torch.exp(self.log_noise) * self.scaler.scale**2
+
+
+def _delayed(x: torch.Tensor) -> torch.Tensor:
+    """(B, T, F) → the same one step later: step t holds step t-1, step 0 zeros."""
+    return torch.cat([torch.zeros_like(x[:, :1]), x[:, :-1]], dim=1)
