@@ -7,6 +7,7 @@ defaults:
   - logger: mlflow
   - paths: default
   - scoring: default
+  - anchor: default
   - calibration: default
   - hydra: default
   - _self_

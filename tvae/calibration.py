@@ -28,7 +28,6 @@ from typing import Any
 
 import hydra
 import numpy as np
-import torch
 from omegaconf import DictConfig
 
 from tvae import metrics
@@ -79,12 +78,14 @@ class Calibration:
                 f"{self.before:.1%} → {self.after:.1%} (nominal {self.nominal:.1%})")
 
 
-def _tvae_parts(ckpt: dict[str, Any], source: str) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(config, forecaster state dict) of a TVAE checkpoint; CalibrationError for other kinds."""
+def tvae_parts(ckpt: dict[str, Any], source: str, what: str = "latent temperature to calibrate"
+               ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(config, forecaster state dict) of a TVAE checkpoint; CalibrationError for other kinds
+    (they have no `what`)."""
     kind = ckpt[FORMAT_KEY]["kind"]
     if kind != "tvae":
-        raise CalibrationError(f"{source}: a {kind} model has no latent temperature to "
-                               "calibrate; only TVAE checkpoints (model=tvae or tvae_ci) can be")
+        raise CalibrationError(f"{source}: a {kind} model has no {what}; only TVAE checkpoints "
+                               "(model=tvae or tvae_ci) have one")
     # through the config class: a checkpoint from before the temperature existed gets τ = 1
     config = TVAEConfig.from_dict(ckpt["hyper_parameters"]["config"]).to_dict()
     state = {k.removeprefix("forecaster."): v for k, v in ckpt["state_dict"].items()
@@ -204,7 +205,7 @@ def calibrate_checkpoint(ckpt_path: str | Path, out: str | Path | None, flights:
     """Fit τ on `flights` for the TVAE checkpoint at `ckpt_path` (or take `temperature` as it
     is) and write the checkpoint with it to `out` (atomically; None: write nothing)."""
     ckpt = read_checkpoint(ckpt_path)
-    config, state = _tvae_parts(ckpt, str(ckpt_path))
+    config, state = tvae_parts(ckpt, str(ckpt_path))
     if temperature is None:
         result = fit_temperature(config, state, flights, given, n_samples, seed, repeats)
     else:
@@ -214,13 +215,6 @@ def calibrate_checkpoint(ckpt_path: str | Path, out: str | Path | None, flights:
         ckpt["hyper_parameters"]["config"] = {**config, KEY: result.temperature}
         save_atomically(ckpt, out)
     return result
-
-
-def with_temperature(forecaster: torch.nn.Module, kind: str, tau: float) -> torch.nn.Module:
-    """A copy of a TVAE forecaster that samples with latent temperature τ (same weights)."""
-    fresh = build_forecaster(kind, {**forecaster.config.to_dict(), KEY: float(tau)})
-    fresh.load_state_dict(forecaster.state_dict())
-    return fresh.to(next(forecaster.parameters()).device)
 
 
 def _validation_flights(cfg: DictConfig,
@@ -247,7 +241,7 @@ def calibrate(cfg: DictConfig) -> Calibration:
         raise ValueError("give the checkpoint to calibrate: ckpt=<checkpoint path>")
     ckpt = Path(cfg.ckpt)
     out = Path(cfg.out) if cfg.get("out") else ckpt.with_name(f"{ckpt.stem}.calibrated.ckpt")
-    config, _ = _tvae_parts(read_checkpoint(ckpt), str(ckpt))  # before any data is read
+    config, _ = tvae_parts(read_checkpoint(ckpt), str(ckpt))  # before any data is read
     settings = cfg.calibration
     result = calibrate_checkpoint(ckpt, out, _validation_flights(cfg, config),
                                   list(settings.given),

@@ -7,7 +7,10 @@ The graph maps values (B, T, D) float32 metres (zero where unobserved), mask (B,
 0/1 and eps (S, B, Z) standard-normal draws to samples (S, B, T, D) metres: encoder, latents
 z = μ + σ·eps, decoder and de-standardisation. Drawing eps, putting observations on the grid
 and taking moments is the caller's part; everything needed for it is in the model's metadata
-(`METADATA_KEYS`), so C++ code on a robot needs only the .onnx file.
+(`METADATA_KEYS`), so C++ code on a robot needs only the .onnx file. A physics-anchored TVAE
+(`tvae.anchor`) keeps its anchor in the metadata's config (`anchor_*`): the graph is the TVAE
+alone, and the loader below applies the anchor in Python as the torch predictor does; other
+callers blend the means themselves.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from tvae.anchor import PhysicsAnchor
 from tvae.cli import parse_args
 from tvae.extras import optional_module
 from tvae.nets.tvae import TrajectoryVAE, TVAEConfig
@@ -102,6 +106,7 @@ class OnnxForecaster:
                              f"{meta.get('tvae_format')!r}, expected {FORMAT})")
         self.config = TVAEConfig.from_dict(json.loads(meta["config"]))
         self.latent_dim = self.config.latent_dim
+        self.anchor = PhysicsAnchor.of(self.config)  # applied by the predictor, in Python
         self.noise_var = np.array(json.loads(meta["noise_var"]), dtype=np.float64)  # (D,)
 
     def sampler(self, dtype: torch.dtype = torch.float32) -> OnnxForecaster:

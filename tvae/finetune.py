@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from tvae.anchor import FIELDS as ANCHOR_FIELDS
 from tvae.checkpoint import FORMAT_KEY, read_checkpoint
 from tvae.forecaster import build_forecaster
 
@@ -31,9 +32,10 @@ log = logging.getLogger(__name__)
 LOC_TOLERANCE = 3.0
 SCALE_TOLERANCE = 5.0
 SCALING = ("loc", "scale")
-# prediction settings, not the network: a calibrated checkpoint's latent temperature is not
-# carried over (the fine-tuned model takes its configured one and is calibrated anew)
-NOT_COMPARED = ("latent_temperature",)
+# prediction settings, not the network: a calibrated checkpoint's latent temperature and an
+# anchored one's physics anchor are not carried over (the fine-tuned model takes its configured
+# ones and is calibrated and anchored anew)
+NOT_COMPARED = ("latent_temperature", *ANCHOR_FIELDS)
 
 
 @dataclass(frozen=True)

@@ -165,6 +165,16 @@ def build_forecaster(kind: str, config: Mapping[str, Any]) -> torch.nn.Module:
     return cls(cls.Config.from_dict(config))
 
 
+def with_config(forecaster: torch.nn.Module, kind: str, config: Mapping[str, Any]
+                ) -> torch.nn.Module:
+    """A copy of a forecaster of `kind` with its weights but another config: the post-hoc
+    prediction settings (latent temperature, physics anchor) fitted after training."""
+    fresh = build_forecaster(kind, config)
+    fresh.load_state_dict(forecaster.state_dict())
+    tensor = next(iter([*forecaster.parameters(), *forecaster.buffers()]), None)
+    return fresh if tensor is None else fresh.to(tensor.device)
+
+
 def _coerce(name: str, value: Any, hint: Any) -> Any:
     """`value` as the annotated type, or TypeError naming the field."""
     if get_origin(hint) is tuple:

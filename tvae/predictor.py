@@ -165,9 +165,9 @@ class Predictor:
                 pre: tuple[Any, torch.Tensor] | None = None) -> torch.Tensor:
         """(B, T, D) metres + (B, T) mask → samples (S, B, R, D) metres at grid `steps` (R,).
 
-        Latent-noise models get their standard-normal draws here, other kinds draw their own;
-        seeded, every trajectory gets the same draws, so that its samples do not depend on the
-        batch.
+        Latent-noise models get their standard-normal draws here (and their physics anchor's
+        blend, `tvae.anchor`), other kinds draw their own; seeded, every trajectory gets the
+        same draws, so that its samples do not depend on the batch.
         """
         batch = len(values)
         gen = self._fresh if seed is None else self._seeded.manual_seed(seed)
@@ -175,8 +175,11 @@ class Predictor:
             shape = (n_samples, batch if seed is None else 1, sampler.latent_dim)
             eps = torch.randn(shape, generator=gen, device=self.device).expand(-1, batch, -1)
             if pre is not None:
-                return sampler.sample_latents(sampler.summarise(pre[1]), eps, steps)
-            return sampler.sample_steps(values, mask, eps, steps, span)
+                out = sampler.sample_latents(sampler.summarise(pre[1]), eps, steps)
+            else:
+                out = sampler.sample_steps(values, mask, eps, steps, span)
+            anchor = getattr(self.forecaster, "anchor", None)
+            return out if anchor is None else anchor.apply(out, values, mask, steps)
         return self.forecaster.sample(values, mask, n_samples, None if seed is None else gen
                                       )[:, :, torch.from_numpy(steps).to(self.device)]
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,8 +24,9 @@ from omegaconf import DictConfig
 from tvae.checkpoint import check_resumable, read_checkpoint
 from tvae.checkpointing import AtomicCheckpointIO
 from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
-from tvae.forecaster import FlightData
+from tvae.forecaster import FlightData, with_config
 from tvae.models import ForecastModule
+from tvae.nets.tvae import TVAEConfig
 from tvae.run_summary import log_headline_metrics, log_summary_params
 from tvae.tracking import Heartbeat, RunRecord, prepare_store
 
@@ -94,8 +95,9 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
         if ckpt_cb is not None and ckpt_cb.best_model_score is not None:
             metrics[f"best/{ckpt_cb.monitor}"] = float(ckpt_cb.best_model_score)
         best = ckpt_cb.best_model_path if ckpt_cb is not None else ""
-        if (cfg.get("calibration") or {}).get("enabled"):
-            metrics.update(_calibrate(cfg, trainer, model, datamodule, best, record))
+        for step, fit in (("anchor", _anchor), ("calibration", _calibrate)):
+            if (cfg.get(step) or {}).get("enabled"):
+                metrics.update(fit(cfg, trainer, model, datamodule, best, record))
         if cfg.get("test"):
             test_metrics = trainer.test(model, datamodule=datamodule,
                                         ckpt_path=best or None, verbose=True)
@@ -131,46 +133,66 @@ def _save_fitted(trainer: L.Trainer, ckpt_cb: ModelCheckpoint) -> None:
         trainer.save_checkpoint(last)
 
 
+def _anchor(cfg: DictConfig, trainer: L.Trainer, model: ForecastModule, datamodule: Any,
+            best: str, record: RunRecord) -> dict[str, float]:
+    """`anchor.enabled`: the TVAE's physics anchor (`tvae.anchor`): the ball model fitted on
+    the training flights, the blend weights on the validation flights."""
+    from tvae.anchor import AnchorError, anchor_checkpoint
+
+    settings = cfg.anchor
+    flights = {split: [(f.times, f.positions) for f in getattr(datamodule, f"{split}_flights")]
+               for split in ("train", "val")}
+    return _post_hoc("anchor", AnchorError, lambda: anchor_checkpoint(
+        best, best, flights["train"], flights["val"], list(settings.given),
+        int(settings.n_samples), int(settings.seed)), trainer, model, best, record)
+
+
 def _calibrate(cfg: DictConfig, trainer: L.Trainer, model: ForecastModule, datamodule: Any,
                best: str, record: RunRecord) -> dict[str, float]:
     """`calibration.enabled`: the TVAE's latent temperature fitted on the validation flights
-    (`tvae.calibration`) and written into the best checkpoint, which the test, the figure and
-    every later use then read; the in-memory model samples with it too. Other kinds have no
-    temperature and are left as they are."""
-    from tvae.calibration import KEY, CalibrationError, calibrate_checkpoint, with_temperature
+    (`tvae.calibration`)."""
+    from tvae.calibration import CalibrationError, calibrate_checkpoint
 
-    if KEY not in model.hparams["config"]:
-        log.info("calibration.enabled: a %s model has no latent temperature; not calibrated",
-                 model.model_name)
+    settings = cfg.calibration
+    return _post_hoc("calibration", CalibrationError, lambda: calibrate_checkpoint(
+        best, best, [(f.times, f.positions) for f in datamodule.val_flights],
+        list(settings.given), int(settings.n_samples), int(settings.seed),
+        int(settings.repeats)), trainer, model, best, record)
+
+
+def _post_hoc(step: str, error: type[Exception], fit: Callable[[], Any], trainer: L.Trainer,
+              model: ForecastModule, best: str, record: RunRecord) -> dict[str, float]:
+    """A post-hoc TVAE prediction setting (`step`: calibration, anchor) fitted by `fit` and
+    written into the best checkpoint, which the test, the figure and every later use then
+    read; the in-memory model predicts with it too. Other kinds have no such settings; a
+    failed fit (`error`) leaves the trained model as it is, with the reason logged and tagged
+    on the run."""
+    if model.kind != "tvae":
+        log.info("%s.enabled: a %s model has none; left as it is", step, model.model_name)
         return {}
-    settings, out = cfg.calibration, {}
+    out: dict[str, float] = {}
     if rank_zero_only.rank == 0:  # one writer; under DDP the others wait for the file
         try:
             if not best:
-                raise CalibrationError("calibration.enabled writes the fitted temperature into "
-                                       "the best checkpoint, and this run has none "
-                                       "(callbacks=default keeps one)")
-            result = calibrate_checkpoint(
-                best, best, [(f.times, f.positions) for f in datamodule.val_flights],
-                list(settings.given), int(settings.n_samples), int(settings.seed),
-                int(settings.repeats))
-        except CalibrationError as exc:  # the trained model stands; say why it is uncalibrated
-            log.warning("calibration failed, the model keeps its temperature: %s", exc)
+                raise error(f"{step}.enabled writes into the best checkpoint, and this run has "
+                            "none (callbacks=default keeps one)")
+            result = fit()
+        except error as exc:  # the trained model stands; say why the step did not apply
+            log.warning("%s failed, the model is left as it was: %s", step, exc)
             if record.logger is not None:
-                record.logger.experiment.set_tag(record.run_id, "calibration_error",
-                                                 str(exc)[:4000])
+                record.logger.experiment.set_tag(record.run_id, f"{step}_error", str(exc)[:4000])
         else:
-            log.info("calibration: %s", result.describe())
+            log.info("%s: %s", step, result.describe())
             out = result.metrics()
             if record.logger is not None:
                 for key, value in out.items():
                     record.logger.experiment.log_metric(record.run_id, key, value)
-    trainer.strategy.barrier("calibration")
+    trainer.strategy.barrier(step)
     if not best:
         return out
-    tau = read_checkpoint(best)["hyper_parameters"]["config"][KEY]
-    if tau != model.forecaster.config.latent_temperature:
-        model.forecaster = with_temperature(model.forecaster, model.kind, tau)
+    config = TVAEConfig.from_dict(read_checkpoint(best)["hyper_parameters"]["config"])
+    if config != model.forecaster.config:
+        model.forecaster = with_config(model.forecaster, model.kind, config.to_dict())
         model.hparams["config"] = model.forecaster.config.to_dict()
     return out
 

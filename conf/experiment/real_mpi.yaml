@@ -13,5 +13,7 @@ trainer:
 data:
   rotation_deg: 45.0
   translation: [0.6, 0.8, 0.0]
+anchor:
+  enabled: true   # TVAE: its mean blended with the ball model's, weights fitted on validation (tvae.anchor)
 calibration:
   enabled: true   # TVAE: latent temperature fitted on the validation flights (tvae.calibration)

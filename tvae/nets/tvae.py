@@ -15,6 +15,7 @@ from torch import nn
 from tvae.forecaster import ForecasterConfig
 from tvae.nets.common import Standardizer, gaussian_nll, mlp
 from tvae.nets.tvae_sampler import LOGVAR_MAX, TVAESampler
+from tvae.physics.ball import BallPhysics
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,14 @@ class TVAEConfig(ForecasterConfig):
     # post-hoc calibration: predictions draw z = μ + τ·σ·ε with τ fitted on validation
     # flights (`tvae.calibration`); 1.0 is the trained model as it is
     latent_temperature: float = 1.0
+    # post-hoc physics anchor (`tvae.anchor`): the TVAE's weight `anchor_weight` in the blend
+    # of its mean with the ball model's at `anchor_given` observations (no knots: none), the
+    # ball model's drag, bounce factors and table height
+    anchor_given: tuple[int, ...] = ()
+    anchor_weight: tuple[float, ...] = ()
+    anchor_drag: float = 0.15
+    anchor_bounce: tuple[float, ...] = (0.9, 0.9, 0.9)
+    anchor_table_z: float = 0.0
 
     @property
     def variant(self) -> str | None:
@@ -45,6 +54,15 @@ class TVAEConfig(ForecasterConfig):
         if not 0 < self.latent_temperature < float("inf"):
             raise ValueError(f"latent_temperature must be a positive number, got "
                              f"{self.latent_temperature}")
+        given, weight = self.anchor_given, self.anchor_weight
+        if len(given) != len(weight) or not all(0 <= w <= 1 for w in weight) or \
+                not all(a < b for a, b in zip((0, *given), given, strict=False)):
+            raise ValueError(f"anchor_given must be increasing positive numbers of given "
+                             f"observations and anchor_weight one weight in [0, 1] for each, "
+                             f"got {list(given)} and {list(weight)}")
+        if given:  # the ball model's own checks
+            BallPhysics(drag=self.anchor_drag, bounce=self.anchor_bounce,
+                        table_z=self.anchor_table_z)
 
 
 class TrajectoryVAE(nn.Module):
@@ -79,6 +97,9 @@ class TrajectoryVAE(nn.Module):
             nn.ReLU(), mlp([*config.decoder_out_hidden, config.n_steps * config.dim])
         )
         self.log_noise = nn.Parameter(torch.zeros(config.dim))
+        from tvae.anchor import PhysicsAnchor  # here: the anchor's ball model imports tvae.nets
+
+        self.anchor = PhysicsAnchor.of(config)  # None: the TVAE's own mean
 
     def _flat_input(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """(B, T, D) metres + (B, T) mask → (B, T·(D+1)) standardised, zero where unobserved."""
@@ -169,11 +190,13 @@ class TrajectoryVAE(nn.Module):
     ) -> torch.Tensor:
         """Trajectories drawn given the past: (B, T, D) + (B, T) → (S, B, T, D) in metres.
 
-        Encodes the past once, draws S latents and decodes them in one batch.
+        Encodes the past once, draws S latents and decodes them in one batch; a physics
+        anchor then moves each trajectory's samples to the blended mean.
         """
         eps = torch.randn((n_samples, len(values), self.latent_dim), generator=generator,
                           device=values.device)
-        return self.sampler().sample_steps(values, mask.bool(), eps)
+        samples = self.sampler().sample_steps(values, mask.bool(), eps)
+        return samples if self.anchor is None else self.anchor.apply(samples, values, mask)
 
     @property
     def noise_var(self) -> torch.Tensor:

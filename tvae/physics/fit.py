@@ -1,8 +1,8 @@
 """Estimating the ball model from data: initial states per flight and the physics parameters.
 
-- `posterior_coefficients`: Bayesian polynomial regression per axis on a flight's observations
-  (Chen et al. 2015, as in the paper's physics baseline) → samples of the local polynomial,
-  hence of (position, velocity).
+- `polynomial_posterior`, `posterior_coefficients`: Bayesian polynomial regression per axis on
+  a flight's observations (Chen et al. 2015, as in the paper's physics baseline) → the local
+  polynomial's posterior and samples of it, hence of (position, velocity).
 - `fit_ball_physics`: drag coefficient, per-axis bounce factors and table height from a set of
   recorded flights, by least squares on local polynomial fits (no optimiser, numpy only).
   It ignores spin: the Magnus force and the bounce's friction are not fitted (the model it
@@ -19,6 +19,24 @@ import numpy as np
 from tvae.physics.ball import GRAVITY, BallPhysics
 
 
+def polynomial_posterior(
+    t: np.ndarray, y: np.ndarray, t_eval: float, degree: int, prior_var: float,
+    noise_std: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior of polynomial coefficients in powers of (t - t_eval), per axis.
+
+    t (N,), y (N, D): observations. Prior: coefficients ~ N(0, prior_var·I); likelihood:
+    y ~ N(poly(t), noise_std²). Returns the mean (k+1, D) (position at t_eval is [0],
+    velocity [1]) and the Cholesky factor (k+1, k+1) of the covariance every axis shares.
+    """
+    tau = t - t_eval
+    phi = tau[:, None] ** np.arange(degree + 1)  # (N, k+1)
+    precision = phi.T @ phi / noise_std**2 + np.eye(degree + 1) / prior_var
+    cov = np.linalg.inv(precision)
+    mean = cov @ phi.T @ y / noise_std**2  # (k+1, D)
+    return mean, np.linalg.cholesky(0.5 * (cov + cov.T))
+
+
 def posterior_coefficients(
     t: np.ndarray,
     y: np.ndarray,
@@ -29,19 +47,16 @@ def posterior_coefficients(
     n_samples: int,
     rng: np.random.Generator,
 ) -> np.ndarray:
-    """Samples of polynomial coefficients in powers of (t - t_eval), per axis.
+    """Samples (S, k+1, D) of the `polynomial_posterior`: position at t_eval is [:, 0],
+    velocity [:, 1]."""
+    mean, chol = polynomial_posterior(t, y, t_eval, degree, prior_var, noise_std)
+    return draw_coefficients(mean, chol, n_samples, rng)
 
-    t (N,), y (N, D): observations. Prior: coefficients ~ N(0, prior_var·I); likelihood:
-    y ~ N(poly(t), noise_std²). Returns (S, k+1, D): position at t_eval is [:, 0], velocity
-    [:, 1].
-    """
-    tau = t - t_eval
-    phi = tau[:, None] ** np.arange(degree + 1)  # (N, k+1)
-    precision = phi.T @ phi / noise_std**2 + np.eye(degree + 1) / prior_var
-    cov = np.linalg.inv(precision)
-    mean = cov @ phi.T @ y / noise_std**2  # (k+1, D): same posterior cov for every axis
-    chol = np.linalg.cholesky(0.5 * (cov + cov.T))
-    eps = rng.standard_normal((n_samples, degree + 1, y.shape[1]))
+
+def draw_coefficients(mean: np.ndarray, chol: np.ndarray, n_samples: int,
+                      rng: np.random.Generator) -> np.ndarray:
+    """(S, k+1, D) draws from a `polynomial_posterior`'s mean (k+1, D) and factor."""
+    eps = rng.standard_normal((n_samples, *mean.shape))
     return mean[None] + np.einsum("ij,sjd->sid", chol, eps)
 
 

@@ -17,7 +17,7 @@ from torch import nn
 from tvae.forecaster import ForecasterConfig
 from tvae.nets.common import gaussian_nll
 from tvae.physics.ball import BallPhysics
-from tvae.physics.fit import fit_ball_physics, posterior_coefficients
+from tvae.physics.fit import draw_coefficients, fit_ball_physics, polynomial_posterior
 
 # the integrator's default step (s): ~2e-5 m from the step-by-step solution at 100 and 180 Hz
 # (RK4 with quintic Hermite interpolation between steps, see `BallPhysics.integrate`)
@@ -169,12 +169,29 @@ class PhysicsForecaster(nn.Module):
         seed = None if generator is None else int(torch.randint(
             2**62, (1,), generator=generator, device=generator.device))
         shared = np.random.default_rng(seed)
+        fit = self._posteriors(values, mask)
+        coefs = []
+        for mean, chol in zip(fit.mean, fit.chol, strict=True):
+            rng = shared if seed is None else np.random.default_rng(seed)
+            coefs.append(draw_coefficients(mean, chol, n_samples, rng))  # (S, k+1, 3)
+        out = self._fly(np.stack(coefs, axis=1), fit)  # (S, B, k+1, 3) → (S, B, T, 3)
+        return torch.from_numpy(out).to(device=values.device, dtype=torch.float32)
+
+    def mean_path(self, values: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
+        """(B, T, 3) + (B, T) → (B, T, 3) float64 data units: the trajectory of the posterior
+        mean state, the model's point forecast (without drawing samples)."""
+        fit = self._posteriors(values, mask)
+        return self._fly(fit.mean[None], fit)[0]
+
+    def _posteriors(self, values: torch.Tensor, mask: torch.Tensor) -> _Posteriors:
+        """Per trajectory, the polynomial posterior of its fit window (ValueError when it has
+        fewer observations than the fit needs)."""
         vals, msk = values.detach().double().cpu().numpy(), mask.cpu().numpy()
         batch, T = msk.shape
         grid_t = np.arange(T) * self.dt
         starts = np.empty(batch, dtype=np.int64)
         bounced = np.zeros(batch, dtype=np.int64)
-        coefs = []
+        means, chols = [], []
         for b in range(batch):
             idx = np.flatnonzero(msk[b])
             if len(idx) < self.min_observations:
@@ -184,14 +201,21 @@ class PhysicsForecaster(nn.Module):
                 )
             idx, bounced[b] = self.fit_window(idx, vals[b, idx, 2])
             starts[b] = idx[len(idx) // 2] if self.state_at == "middle" else idx[0]
-            coefs.append(posterior_coefficients(
-                grid_t[idx], vals[b, idx], grid_t[starts[b]], self.degree, self.prior_var,
-                self.noise_std, n_samples,
-                shared if seed is None else np.random.default_rng(seed)))  # (S, k+1, 3)
-        coef = np.stack(coefs, axis=1)  # (S, B, k+1, 3)
+            mean, chol = polynomial_posterior(grid_t[idx], vals[b, idx], grid_t[starts[b]],
+                                              self.degree, self.prior_var, self.noise_std)
+            means.append(mean)
+            chols.append(chol)
+        return _Posteriors(np.stack(means), np.stack(chols), starts, bounced, T)
+
+    def _fly(self, coef: np.ndarray, fit: _Posteriors) -> np.ndarray:
+        """Polynomial coefficients (S, B, k+1, 3) of states at the fit's starts → (S, B, T, 3):
+        the ball model from each start on, the polynomial itself before it."""
+        n_samples, batch = coef.shape[:2]
+        T, starts = fit.n_steps, fit.starts
+        grid_t = np.arange(T) * self.dt
         span = T - int(starts.min())
         flown = self.physics.integrate(coef[:, :, 0], coef[:, :, 1], span, self.dt,
-                                       self.stride, bounced)  # (S, B, span, 3)
+                                       self.stride, fit.bounced)  # (S, B, span, 3)
         out = np.empty((n_samples, batch, T, 3))
         powers = np.arange(self.degree + 1)
         for b in range(batch):
@@ -200,4 +224,17 @@ class PhysicsForecaster(nn.Module):
             if s > 0:  # before the state: the sampled polynomial itself
                 tau = (grid_t[:s] - grid_t[s])[:, None] ** powers  # (s, k+1)
                 out[:, b, :s] = np.einsum("tk,skd->std", tau, coef[:, b])
-        return torch.from_numpy(out).to(device=values.device, dtype=torch.float32)
+        return out
+
+
+@dataclass(frozen=True)
+class _Posteriors:
+    """The polynomial posteriors of a batch: mean (B, k+1, 3) and Cholesky factor
+    (B, k+1, k+1) of each trajectory's coefficients, the grid step of its state (B,), the
+    bounces before it (B,), and the grid's length T."""
+
+    mean: np.ndarray
+    chol: np.ndarray
+    starts: np.ndarray
+    bounced: np.ndarray
+    n_steps: int
