@@ -11,7 +11,11 @@ from datamodules import SimDataModule
 from tvae.checkpoint import FORMAT_KEY, FORMAT_VERSION
 from tvae.forecaster import build_forecaster
 
+# tvae_anchored: a physics anchor (`tvae.anchor`) whose weights are all below 1, so that every
+# query pays for the ball model's forecast
 VARIANTS = {"tvae": ("tvae", {}), "tvae_ci": ("tvae", {"conditional_independence": True}),
+            "tvae_anchored": ("tvae", {"anchor_given": [10, 50, 100],
+                                       "anchor_weight": [0.5, 0.9, 0.3]}),
             "lstm": ("lstm", {}), "physics": ("physics", {})}
 
 

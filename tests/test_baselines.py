@@ -71,6 +71,24 @@ def test_physics_predictor_matches_noise_free_flights():
         assert err.max() < 0.01, err.max()  # a bounce and ~1 s of flight later
 
 
+@pytest.mark.parametrize("gate, most", [(None, 0.02), (math.inf, None)])  # default, no gate
+def test_gross_outliers_are_left_out_of_the_physics_fit(monkeypatch, gate, most):
+    """Two observations a metre off (one of them the last given) move the forecast by under
+    2 cm; without the gate they move it by decimetres."""
+    import tvae.physics.forecaster as phys
+
+    if gate is not None:
+        monkeypatch.setattr(phys, "OUTLIER_GATE", gate)
+    f = BallSimulator().simulate(1, seed=4)[0]
+    p = _physics_predictor()
+    clean = p.predict(f.times[:30], f.positions[:30], f.times[30:], seed=0).mean
+    bad = f.positions[:30].copy()
+    bad[12] += [0.8, -1.0, 0.4]
+    bad[29] += [0.0, 0.5, -0.7]
+    moved = np.abs(p.predict(f.times[:30], bad, f.times[30:], seed=0).mean - clean).max()
+    assert moved < most if most is not None else moved > 0.1
+
+
 def test_physics_predictor_needs_enough_observations():
     f = BallSimulator().simulate(1, seed=0)[0]
     p = _physics_predictor()
