@@ -194,22 +194,3 @@ def test_training_anchors_the_best_checkpoint_then_calibrates(make_cfg, monkeypa
     run = mlflow.MlflowClient(cfg.paths.mlflow_uri).get_run(result.run_id)
     assert run.data.metrics["anchor/weight_given10"] == weight
     assert "anchor/val_err_anchored_given30" in run.data.metrics
-
-
-def test_a_failed_anchor_leaves_the_trained_run_whole(make_cfg, monkeypatch):
-    import mlflow
-
-    import tvae.anchor as anchor
-
-    def failing_fit(*args, **kwargs):
-        raise AnchorError("no ball model (made up for the test)")
-
-    monkeypatch.setattr(anchor, "fit_anchor", failing_fit)
-    cfg = make_cfg(*TINY, "anchor.enabled=true")
-    result = run_training(cfg)
-    assert "test/err_given30" in result.metrics
-    assert read_checkpoint(result.best_checkpoint)["hyper_parameters"]["config"][
-        "anchor_given"] == []
-    run = mlflow.MlflowClient(cfg.paths.mlflow_uri).get_run(result.run_id)
-    assert "made up for the test" in run.data.tags["anchor_error"]
-    assert run.info.status == "FINISHED"

@@ -209,23 +209,31 @@ def test_a_checkpoint_from_before_the_temperature_resumes_and_calibrates(tiny_ru
     assert result.initial_temperature == 1.0 and result.temperature > 1.0
 
 
-def test_a_failed_calibration_leaves_the_trained_run_whole(make_cfg, monkeypatch):
-    """No τ reaches nominal (the 2-epoch model's noise is too wide): training still tests,
-    keeps τ = 1 in best.ckpt and records why in the run, instead of ending in an error."""
+@pytest.mark.parametrize("step, fit, key, unchanged", [
+    ("calibration", "tvae.calibration.fit_temperature", "latent_temperature", 1.0),
+    ("anchor", "tvae.anchor.fit_anchor", "anchor_given", []),
+])
+def test_a_failed_post_hoc_step_leaves_the_trained_run_whole(make_cfg, monkeypatch, step, fit,
+                                                              key, unchanged):
+    """A post-hoc step that cannot be fitted (here made to fail): training still tests, keeps
+    the configured value in best.ckpt and records why in the run, instead of ending in an
+    error."""
     import mlflow
 
-    import tvae.calibration as cal
+    from tvae.anchor import AnchorError
+
+    error = {"calibration": CalibrationError, "anchor": AnchorError}[step]
 
     def failing_fit(*args, **kwargs):
-        raise CalibrationError("no τ reaches nominal (made up for the test)")
+        raise error("no fit (made up for the test)")
 
-    monkeypatch.setattr(cal, "fit_temperature", failing_fit)
-    cfg = make_cfg(*TINY, "calibration.enabled=true")
+    monkeypatch.setattr(fit, failing_fit)
+    cfg = make_cfg(*TINY, f"{step}.enabled=true")
     result = run_training(cfg)
     assert "test/err_given30" in result.metrics
-    assert not any(k.startswith("calibration/") for k in result.metrics)
+    assert not any(k.startswith(f"{step}/") for k in result.metrics)
     best = read_checkpoint(result.best_checkpoint)
-    assert best["hyper_parameters"]["config"]["latent_temperature"] == 1.0
+    assert best["hyper_parameters"]["config"][key] == unchanged
     run = mlflow.MlflowClient(cfg.paths.mlflow_uri).get_run(result.run_id)
-    assert "no τ reaches nominal" in run.data.tags["calibration_error"]
+    assert "made up for the test" in run.data.tags[f"{step}_error"]
     assert run.info.status == "FINISHED"
