@@ -75,18 +75,19 @@ def test_weights_follow_the_knots_and_skip_too_short_pasts(tiny_run):
     assert PhysicsAnchor.of(build_forecaster("tvae", config).config) is None
 
 
-@pytest.mark.parametrize("fields", [
-    {"anchor_weight": [0.2]},  # one weight for two knots
-    {"anchor_weight": [0.2, 1.5]},  # outside [0, 1]
-    {"anchor_given": [50, 10]},  # not increasing
-    {"anchor_given": [0, 10]},  # not positive
+@pytest.mark.parametrize("fields, message", [
+    ({"anchor_weight": [0.2]}, "anchor_given must be increasing"),  # one weight, two knots
+    ({"anchor_weight": [0.2, 1.5]}, "anchor_given must be increasing"),  # outside [0, 1]
+    ({"anchor_given": [50, 10]}, "anchor_given must be increasing"),  # not increasing
+    ({"anchor_given": [0, 10]}, "anchor_given must be increasing"),  # not positive
+    ({"anchor_drag": -1.0}, "drag must be a finite number"),
+    ({"anchor_bounce": [0.9, 0.9]}, "bounce must be three factors"),
+    ({"dim": 2, "loc": [0.0, 0.0], "scale": [1.0, 1.0]}, "anchor .* needs 3-D positions"),
 ])
-def test_bad_anchor_fields_are_named(tiny_run, fields):
+def test_bad_anchor_fields_are_named(tiny_run, fields, message):
     config = read_checkpoint(tiny_run["ckpt"])["hyper_parameters"]["config"]
-    with pytest.raises(ValueError, match="anchor_given must be increasing"):
+    with pytest.raises(ValueError, match=message):
         build_forecaster("tvae", {**config, **KNOTS, **fields})
-    with pytest.raises(ValueError, match="drag"):
-        build_forecaster("tvae", {**config, **KNOTS, "anchor_drag": -1.0})
 
 
 def test_predictor_session_and_onnx_apply_the_same_anchor(tiny_run, tmp_path, flight):
@@ -96,6 +97,10 @@ def test_predictor_session_and_onnx_apply_the_same_anchor(tiny_run, tmp_path, fl
     pred = times[30:200:7]
     got = p.predict(times[:30], pos[:30], pred, n_samples=16, seed=2)
     base = plain.predict(times[:30], pos[:30], pred, n_samples=16, seed=2)
+    # in a batch, beside trajectories with other numbers of observations: the same bits
+    batch = p.predict_batch([times[:2], times[:30], times[:80]], [pos[:2], pos[:30], pos[:80]],
+                            [pred, pred, times[80:200:7]], n_samples=16, seed=2)
+    np.testing.assert_array_equal(batch[1].samples, got.samples)
     np.testing.assert_allclose(got.samples - got.mean, base.samples - base.mean, atol=2e-5)
     assert np.abs(got.mean - base.mean).max() > 0.01
     s = p.session(t_start=times[0])
@@ -159,6 +164,10 @@ def test_fit_errors_say_what_is_missing(tiny_run, tmp_path):
         fit_anchor(config, state, [(t[:20], p[:20]) for t, p in train], val)
     with pytest.raises(AnchorError, match="give smaller anchor.given"):
         fit_anchor(config, state, train, val, given=(1000,))
+    with pytest.raises(AnchorError, match="at least 3 .*got \\[1, 2\\]"):
+        fit_anchor(config, state, train, val, given=(1, 2))
+    with pytest.raises(AnchorError, match="n_samples must be at least 2"):
+        fit_anchor(config, state, train, val, n_samples=1)
     physics = torch.load(tiny_run["ckpt"], weights_only=True)
     physics["tvae_format"]["kind"] = "lstm"
     torch.save(physics, tmp_path / "lstm.ckpt")
@@ -173,7 +182,15 @@ def test_training_anchors_the_best_checkpoint_then_calibrates(make_cfg, monkeypa
 
     import tvae.calibration as cal
 
-    seen = {}
+    seen, on_grid = {}, []
+    apply = PhysicsAnchor.apply
+
+    def spy(self, samples, values, mask, steps=None):
+        if steps is None:  # the module's own sample(): the test's, not a predictor's
+            on_grid.append(len(values))
+        return apply(self, samples, values, mask, steps)
+
+    monkeypatch.setattr(PhysicsAnchor, "apply", spy)
 
     def fake_fit(config, state, flights, given, n_samples, seed, repeats):
         seen["anchor_given"] = list(config["anchor_given"])
@@ -191,6 +208,7 @@ def test_training_anchors_the_best_checkpoint_then_calibrates(make_cfg, monkeypa
     weight = result.metrics["anchor/weight_given10"]
     assert weight == best["anchor_weight"][0]
     assert "test/err_given30" in result.metrics
+    assert on_grid  # the in-memory model the test ran was the anchored one
     run = mlflow.MlflowClient(cfg.paths.mlflow_uri).get_run(result.run_id)
     assert run.data.metrics["anchor/weight_given10"] == weight
     assert "anchor/val_err_anchored_given30" in run.data.metrics

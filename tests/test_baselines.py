@@ -17,7 +17,7 @@ from tests.helpers import future_errors, only_run
 from tvae.forecaster import build_forecaster
 from tvae.nets.lstm import LSTMConfig, RecurrentForecaster
 from tvae.physics import BallPhysics
-from tvae.physics.fit import fit_ball_physics, posterior_coefficients
+from tvae.physics.fit import draw_coefficients, fit_ball_physics, polynomial_posterior
 from tvae.predictor import Predictor, load_predictor, predictor_from_module
 from tvae.train import train
 
@@ -47,18 +47,24 @@ def test_parameter_fit_needs_bounces():
         fit_ball_physics(flat)
 
 
+def _posterior_draws(t, y, t_eval, noise_std, n_samples, rng):
+    """Samples (S, 3, D) of the degree-2 posterior (prior variance 100)."""
+    return draw_coefficients(*polynomial_posterior(t, y, t_eval, 2, 100.0, noise_std),
+                             n_samples, rng)
+
+
 def test_polynomial_posterior_recovers_a_known_state():
     t = np.arange(30) / 180
     pos0, vel0, acc = np.array([0.1, 0.2, 0.3]), np.array([1.0, -2.0, 3.0]), np.array([0, 0, -9.8])
     y = pos0 + vel0 * t[:, None] + 0.5 * acc * t[:, None] ** 2
-    c = posterior_coefficients(t, y, 0.0, 2, 100.0, 1e-4, 500, np.random.default_rng(0))
+    c = _posterior_draws(t, y, 0.0, 1e-4, 500, np.random.default_rng(0))
     np.testing.assert_allclose(c[:, 0].mean(0), pos0, atol=1e-4)
     np.testing.assert_allclose(c[:, 1].mean(0), vel0, atol=3e-3)
     np.testing.assert_allclose(c[:, 2].mean(0), acc / 2, atol=0.1)
     # with realistic noise the posterior is wider but centred; tightest in the window's middle
-    end = posterior_coefficients(t, y, 0.0, 2, 100.0, 0.01, 4000, np.random.default_rng(1))
+    end = _posterior_draws(t, y, 0.0, 0.01, 4000, np.random.default_rng(1))
     assert 0.002 < end[:, 0].std(0).mean() < 0.02 and 0.05 < end[:, 1].std(0).mean() < 0.5
-    mid = posterior_coefficients(t, y, t[15], 2, 100.0, 0.01, 4000, np.random.default_rng(1))
+    mid = _posterior_draws(t, y, t[15], 0.01, 4000, np.random.default_rng(1))
     assert mid[:, 1].std(0).mean() < 0.5 * end[:, 1].std(0).mean()
 
 

@@ -57,13 +57,17 @@ def test_refit_scaling_takes_the_new_datas_statistics(tiny_run, make_cfg):
             assert torch.equal(new.state_dict()[name], weight), name
 
 
-def test_a_calibrated_checkpoint_fine_tunes_with_the_configured_temperature(tiny_run, make_cfg,
-                                                                          tmp_path):
+def test_a_calibrated_anchored_checkpoint_fine_tunes_with_the_configured_settings(
+        tiny_run, make_cfg, tmp_path):
+    """The temperature and physics anchor fitted after training are not carried over."""
     ckpt = torch.load(tiny_run["ckpt"], weights_only=True)
-    ckpt["hyper_parameters"]["config"]["latent_temperature"] = 0.5  # as tvae-calibrate writes
+    ckpt["hyper_parameters"]["config"].update(  # as training with calibration and anchor writes
+        latent_temperature=0.5, anchor_given=[10, 50], anchor_weight=[0.3, 0.8],
+        anchor_drag=0.1, anchor_table_z=0.79)
     torch.save(ckpt, tmp_path / "calibrated.ckpt")
     model = _model(make_cfg, f"model.init_from={tmp_path / 'calibrated.ckpt'}")
     assert model.forecaster.config.latent_temperature == 1.0
+    assert model.forecaster.config.anchor_given == () and model.forecaster.anchor is None
     source = load_predictor(tiny_run["ckpt"]).forecaster
     assert _same_samples(model.forecaster, source, source.config.n_steps)
 

@@ -33,9 +33,8 @@ import torch
 
 from tvae import metrics
 from tvae.checkpoint import read_checkpoint
-from tvae.forecaster import build_forecaster
 from tvae.physics.forecaster import PhysicsConfig, PhysicsForecaster
-from tvae.predictor import Predictor
+from tvae.predictor import Predictor, build_predictor
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +48,7 @@ class AnchorError(ValueError):
     """The anchor cannot be fitted: wrong model kind, no ball model, no usable flights."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PhysicsAnchor:
     """The ball model and the TVAE's weight at knots of the number of given observations."""
 
@@ -70,7 +69,8 @@ class PhysicsAnchor:
                              np.array(config.anchor_weight, dtype=np.float64))
 
     def weights(self, n_given: np.ndarray) -> np.ndarray:
-        """The TVAE's weight (B,) for trajectories with n_given (B,) observations."""
+        """The TVAE's weight (B,) for trajectories with n_given (B,) observations (observed
+        grid steps: observations that share a step count once)."""
         w = np.interp(n_given, self.given, self.weight)
         return np.where(n_given >= self.physics.min_observations, w, 1.0)
 
@@ -84,12 +84,13 @@ class PhysicsAnchor:
         if not len(rows):
             return samples
         idx = torch.from_numpy(rows).to(samples.device)
-        path = self.physics.mean_path(values[idx], mask[idx])  # (b, T, D)
-        target = torch.from_numpy(path if steps is None else path[:, steps]).to(samples.device)
-        part = samples.index_select(1, idx).float()  # (S, b, R, D)
-        pull = torch.from_numpy(1 - w[rows]).to(samples.device)[:, None, None]  # (b, 1, 1)
-        moved = part + (pull * (target - part.mean(0))).float()[None]
-        return samples.index_copy(1, idx, moved.to(samples.dtype))
+        path = self.physics.mean_path(values[idx], mask[idx])  # (b, T, D) float64
+        target = path if steps is None else path[:, steps]  # (b, R, D)
+        # in float64 on the CPU, trajectory by trajectory: the same bits whatever the batch
+        part = samples.index_select(1, idx).cpu().double().numpy()  # (S, b, R, D)
+        moved = part + ((1 - w[rows])[:, None, None] * (target - part.mean(0)))[None]
+        return samples.index_copy(1, idx, torch.from_numpy(moved).to(samples.device,
+                                                                      samples.dtype))
 
 
 @dataclass(frozen=True)
@@ -128,6 +129,8 @@ def fit_anchor(config: dict[str, Any], state: dict[str, Any], train_flights: Fli
     `val_flights` (knots no validation flight is long enough for are left out)."""
     if not val_flights:
         raise AnchorError("the physics anchor is fitted on validation flights, and there are none")
+    if int(n_samples) < 2:
+        raise AnchorError(f"anchor.n_samples must be at least 2, got {n_samples}")
     spec = {k: config[k] for k in ("n_steps", "dim", "dt", "loc", "scale")}
     try:
         ball = PhysicsForecaster(PhysicsConfig(**spec)).fit(train_flights).config
@@ -137,12 +140,13 @@ def fit_anchor(config: dict[str, Any], state: dict[str, Any], train_flights: Fli
               "anchor_table_z": ball.table_z}
 
     def predictor(extra: dict[str, Any]) -> Predictor:
-        forecaster = build_forecaster("tvae", {**config, **fields, **extra})
-        forecaster.load_state_dict(state)
-        return Predictor(forecaster, "tvae")
+        return build_predictor("tvae", {**config, **fields, **extra}, state)
 
     tvae = predictor(UNANCHORED)
     knots = sorted({int(n) for n in given if int(n) >= ball.degree + 1})
+    if not knots:
+        raise AnchorError(f"anchor.given needs numbers of given observations of at least "
+                          f"{ball.degree + 1} (what the ball model's fit needs), got {list(given)}")
     # a forecast's mean with weight 0 is the physics forecast at its times
     physics = predictor({"anchor_given": knots, "anchor_weight": [0.0] * len(knots)})
     kept, weights, errors = [], [], {"tvae": [], "physics": [], "anchored": []}
@@ -152,12 +156,15 @@ def fit_anchor(config: dict[str, Any], state: dict[str, Any], train_flights: Fli
         except ValueError:
             continue
         m_tvae, m_phys, truth = ([] for _ in range(3))
-        for (_, f_tvae, y), (_, f_phys, _) in zip(
-                metrics.forecast_usable(tvae, queries, n, n_samples, seed),
-                metrics.forecast_usable(physics, queries, n, n_samples, seed), strict=True):
-            m_tvae.append(f_tvae.mean)
-            m_phys.append(f_phys.mean)
-            truth.append(y)
+        try:
+            for (_, f_tvae, y), (_, f_phys, _) in zip(
+                    metrics.forecast_usable(tvae, queries, n, n_samples, seed),
+                    metrics.forecast_usable(physics, queries, n, n_samples, seed), strict=True):
+                m_tvae.append(f_tvae.mean)
+                m_phys.append(f_phys.mean)
+                truth.append(y)
+        except ValueError as exc:  # e.g. a diverged TVAE: the forecast is not finite
+            raise AnchorError(f"the validation forecasts given {n} failed: {exc}") from None
         mt, mp, y = (np.concatenate(a).astype(np.float64) for a in (m_tvae, m_phys, truth))
         gap = mt - mp
         denom = float((gap * gap).sum())
@@ -167,8 +174,8 @@ def fit_anchor(config: dict[str, Any], state: dict[str, Any], train_flights: Fli
         for name, mean in (("tvae", mt), ("physics", mp), ("anchored", mp + w * gap)):
             errors[name].append(float(np.linalg.norm(y - mean, axis=1).mean()))
     if not kept:
-        raise AnchorError(f"no validation flight has more than min(given) = {min(knots, default=0)}"
-                          f" observations inside the horizon: give smaller anchor.given")
+        raise AnchorError(f"no validation flight has more than min(given) = {knots[0]} "
+                          f"observations inside the horizon: give smaller anchor.given")
     n_flights = len(metrics.usable_flights(val_flights, tvae.horizon, kept[0]))
     fields.update(anchor_given=kept, anchor_weight=weights)
     return AnchorFit(fields, {k: tuple(v) for k, v in errors.items()}, n_flights)

@@ -34,9 +34,8 @@ from tvae import metrics
 from tvae.checkpoint import FORMAT_KEY, read_checkpoint
 from tvae.checkpointing import save_atomically
 from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
-from tvae.forecaster import build_forecaster
 from tvae.nets.tvae import TVAEConfig
-from tvae.predictor import Predictor
+from tvae.predictor import Predictor, build_predictor
 
 log = logging.getLogger(__name__)
 
@@ -123,9 +122,7 @@ class _Coverage:
         self.seen: dict[float, float] = {}
 
     def predictor(self, tau: float) -> Predictor:
-        forecaster = build_forecaster("tvae", {**self.config, KEY: float(tau)})
-        forecaster.load_state_dict(self.state)
-        return Predictor(forecaster, "tvae")
+        return build_predictor("tvae", {**self.config, KEY: float(tau)}, self.state)
 
     def __call__(self, tau: float) -> float:
         if tau not in self.seen:

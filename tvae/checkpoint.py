@@ -56,7 +56,8 @@ def check_resumable(path: str | Path, ckpt: Mapping[str, Any],
         raise ValueError(f"ckpt_path={path} holds another model than the one configured, so "
                          f"training cannot resume from it (checkpoint → configured): "
                          f"{'; '.join(diffs)}. Resume with the checkpoint's settings, or train "
-                         "anew without ckpt_path.")
+                         "anew without ckpt_path (a best.ckpt also holds the temperature and "
+                         "physics anchor fitted after training: resume from last.ckpt).")
 
 
 def _current_form(ckpt: Mapping[str, Any]) -> dict[str, Any]:

@@ -34,7 +34,9 @@ METADATA_KEYS = ("tvae_format", "config", "n_steps", "dim", "dt", "latent_dim", 
                  "noise_var", "signature")
 SIGNATURE = ("values (B, T, D) float32 metres, zero where unobserved; mask (B, T) float32 1 = "
              "observed; eps (S, B, Z) float32 ~ N(0, 1) -> samples (S, B, T, D) float32 metres "
-             "at times t_start + dt * (0 .. T-1); several observations on one step are averaged")
+             "at times t_start + dt * (0 .. T-1); several observations on one step are averaged; "
+             "with anchor_given in config (a physics-anchored TVAE) the graph is the TVAE alone: "
+             "blend its sample mean with the ball model's forecast as tvae.anchor describes")
 
 
 class _SamplingPath(nn.Module):

@@ -241,9 +241,18 @@ def load_predictor(
     if dtype != "float32" and kind != "tvae":
         raise ValueError(f"dtype={dtype!r} is only available for tvae models, not {kind}")
     try:
-        forecaster = build_forecaster(kind, ckpt["hyper_parameters"]["config"])
-        forecaster.load_state_dict(_strip_prefix(ckpt["state_dict"], "forecaster."))
+        return build_predictor(kind, ckpt["hyper_parameters"]["config"],
+                               _strip_prefix(ckpt["state_dict"], "forecaster."), device,
+                               _COMPUTE_DTYPES[dtype])
     except (KeyError, RuntimeError, TypeError, ValueError) as exc:
         raise ValueError(f"{path}: checkpoint does not match its {kind} model: {exc}") from None
-    forecaster.to(device)
-    return Predictor(forecaster, kind, _COMPUTE_DTYPES[dtype])
+
+
+def build_predictor(kind: str, config: dict[str, Any], state: dict[str, torch.Tensor],
+                    device: str | torch.device = "cpu",
+                    dtype: torch.dtype = torch.float32) -> Predictor:
+    """The predictor of a `kind` forecaster built from its config (a plain dict) with the
+    weights `state` (its state dict)."""
+    forecaster = build_forecaster(kind, config)
+    forecaster.load_state_dict(state)
+    return Predictor(forecaster.to(device), kind, dtype)

@@ -87,7 +87,7 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
         if model.trainable:
             trainer.fit(model, datamodule=datamodule, ckpt_path=ckpt_path)
         else:  # gradient-free (physics): estimate it, score it, save it
-            model.fit_directly([(f.times, f.positions) for f in datamodule.train_flights])
+            model.fit_directly(_flights(datamodule, "train"))
             trainer.validate(model, datamodule=datamodule, verbose=False)
             if ckpt_cb is not None:
                 _save_fitted(trainer, ckpt_cb)
@@ -140,11 +140,10 @@ def _anchor(cfg: DictConfig, trainer: L.Trainer, model: ForecastModule, datamodu
     from tvae.anchor import AnchorError, anchor_checkpoint
 
     settings = cfg.anchor
-    flights = {split: [(f.times, f.positions) for f in getattr(datamodule, f"{split}_flights")]
-               for split in ("train", "val")}
     return _post_hoc("anchor", AnchorError, lambda: anchor_checkpoint(
-        best, best, flights["train"], flights["val"], list(settings.given),
-        int(settings.n_samples), int(settings.seed)), trainer, model, best, record)
+        best, best, _flights(datamodule, "train"), _flights(datamodule, "val"),
+        list(settings.given), int(settings.n_samples), int(settings.seed)),
+        trainer, model, best, record)
 
 
 def _calibrate(cfg: DictConfig, trainer: L.Trainer, model: ForecastModule, datamodule: Any,
@@ -155,9 +154,14 @@ def _calibrate(cfg: DictConfig, trainer: L.Trainer, model: ForecastModule, datam
 
     settings = cfg.calibration
     return _post_hoc("calibration", CalibrationError, lambda: calibrate_checkpoint(
-        best, best, [(f.times, f.positions) for f in datamodule.val_flights],
-        list(settings.given), int(settings.n_samples), int(settings.seed),
-        int(settings.repeats)), trainer, model, best, record)
+        best, best, _flights(datamodule, "val"), list(settings.given),
+        int(settings.n_samples), int(settings.seed), int(settings.repeats)),
+        trainer, model, best, record)
+
+
+def _flights(datamodule: FlightData, split: str) -> list[tuple[Any, Any]]:
+    """(times, positions) of a split's flights (train, val, test)."""
+    return [(f.times, f.positions) for f in getattr(datamodule, f"{split}_flights")]
 
 
 def _post_hoc(step: str, error: type[Exception], fit: Callable[[], Any], trainer: L.Trainer,

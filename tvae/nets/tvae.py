@@ -60,6 +60,9 @@ class TVAEConfig(ForecasterConfig):
             raise ValueError(f"anchor_given must be increasing positive numbers of given "
                              f"observations and anchor_weight one weight in [0, 1] for each, "
                              f"got {list(given)} and {list(weight)}")
+        if given and self.dim != 3:
+            raise ValueError(f"a physics anchor (anchor_given) needs 3-D positions, got D = "
+                             f"{self.dim}")
         if given:  # the ball model's own checks
             BallPhysics(drag=self.anchor_drag, bounce=self.anchor_bounce,
                         table_z=self.anchor_table_z)

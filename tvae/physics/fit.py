@@ -1,7 +1,7 @@
 """Estimating the ball model from data: initial states per flight and the physics parameters.
 
-- `polynomial_posterior`, `posterior_coefficients`: Bayesian polynomial regression per axis on
-  a flight's observations (Chen et al. 2015, as in the paper's physics baseline) → the local
+- `polynomial_posterior`, `draw_coefficients`: Bayesian polynomial regression per axis on a
+  flight's observations (Chen et al. 2015, as in the paper's physics baseline) → the local
   polynomial's posterior and samples of it, hence of (position, velocity).
 - `fit_ball_physics`: drag coefficient, per-axis bounce factors and table height from a set of
   recorded flights, by least squares on local polynomial fits (no optimiser, numpy only).
@@ -35,22 +35,6 @@ def polynomial_posterior(
     cov = np.linalg.inv(precision)
     mean = cov @ phi.T @ y / noise_std**2  # (k+1, D)
     return mean, np.linalg.cholesky(0.5 * (cov + cov.T))
-
-
-def posterior_coefficients(
-    t: np.ndarray,
-    y: np.ndarray,
-    t_eval: float,
-    degree: int,
-    prior_var: float,
-    noise_std: float,
-    n_samples: int,
-    rng: np.random.Generator,
-) -> np.ndarray:
-    """Samples (S, k+1, D) of the `polynomial_posterior`: position at t_eval is [:, 0],
-    velocity [:, 1]."""
-    mean, chol = polynomial_posterior(t, y, t_eval, degree, prior_var, noise_std)
-    return draw_coefficients(mean, chol, n_samples, rng)
 
 
 def draw_coefficients(mean: np.ndarray, chol: np.ndarray, n_samples: int,

@@ -22,8 +22,9 @@ from tvae.physics.fit import draw_coefficients, fit_ball_physics, polynomial_pos
 # the integrator's default step (s): ~2e-5 m from the step-by-step solution at 100 and 180 Hz
 # (RK4 with quintic Hermite interpolation between steps, see `BallPhysics.integrate`)
 INTEGRATION_STEP = 0.08
-# an observation farther than this (m) from the fitted polynomial is an outlier: ~10 sensor
-# noise stds, several times what drag adds to a quadratic over 30 observations
+# an observation farther than this (m), or than 10 noise stds, from the fitted polynomial is an
+# outlier: 10 stds of the default 1 cm noise, several times what drag adds to a quadratic over
+# 30 observations
 OUTLIER_GATE = 0.1
 
 
@@ -83,9 +84,9 @@ class PhysicsForecaster(nn.Module):
     `noise_std`) to the last `n_fit` given observations since the last bounce among them,
     draws states at the middle of that window from the posterior and integrates each with the
     ball model (no spin: it is not estimated) from there to the horizon; steps before the
-    middle are the sampled polynomials. Observations farther than OUTLIER_GATE from the fitted
-    polynomial are dropped one at a time, the farthest first, and the fit redone (at most a
-    quarter of the window).
+    middle are the sampled polynomials. Observations farther than OUTLIER_GATE (or 10
+    `noise_std`) from the fitted polynomial are dropped one at a time, the farthest first, and
+    the fit redone (at most a quarter of the window).
 
     Those two defaults differ from the paper's baseline (`window="first", state_at="start"`:
     the first n observations, state at their start): the state at the window's middle has a
@@ -197,6 +198,7 @@ class PhysicsForecaster(nn.Module):
         starts = np.empty(batch, dtype=np.int64)
         bounced = np.zeros(batch, dtype=np.int64)
         means, chols = [], []
+        gate = max(OUTLIER_GATE, 10 * self.noise_std)
         for b in range(batch):
             idx = np.flatnonzero(msk[b])
             if len(idx) < self.min_observations:
@@ -212,7 +214,7 @@ class PhysicsForecaster(nn.Module):
                 tau = (grid_t[idx] - grid_t[starts[b]])[:, None] ** np.arange(self.degree + 1)
                 miss = np.linalg.norm(vals[b, idx] - tau @ mean, axis=1)
                 worst = int(np.argmax(miss))
-                if miss[worst] <= OUTLIER_GATE or len(idx) <= self.min_observations:
+                if miss[worst] <= gate or len(idx) <= self.min_observations:
                     break
                 idx = np.delete(idx, worst)
             means.append(mean)
