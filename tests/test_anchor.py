@@ -212,3 +212,18 @@ def test_training_anchors_the_best_checkpoint_then_calibrates(make_cfg, monkeypa
     run = mlflow.MlflowClient(cfg.paths.mlflow_uri).get_run(result.run_id)
     assert run.data.metrics["anchor/weight_given10"] == weight
     assert "anchor/val_err_anchored_given30" in run.data.metrics
+
+
+def test_tvae_calibrate_anchors_first_when_asked(tiny_run, make_cfg, tmp_path, capsys):
+    from tvae.calibration import calibrate
+
+    out = tmp_path / "post_hoc.ckpt"
+    cfg = make_cfg(f"ckpt={tiny_run['ckpt']}", f"out={out}", "anchor.enabled=true",
+                   "anchor.given=[10,30]", "temperature=0.7", "data.n_train=40", "data.n_test=8",
+                   "calibration.repeats=1", config_name="calibrate")
+    calibrate(cfg)
+    assert "physics anchor" in capsys.readouterr().out
+    config = read_checkpoint(out)["hyper_parameters"]["config"]
+    assert config["anchor_given"] == [10, 30] and config["latent_temperature"] == 0.7
+    assert tvae.load_predictor(out).forecaster.anchor is not None
+

@@ -14,6 +14,7 @@ pooled over `repeats` seeds, aiming at its expectation over draws. A calibrated 
 the same checkpoint with that one number of its config changed.
 
     tvae-calibrate ckpt=outputs/train/<run>/checkpoints/best.ckpt [out=<path>] [data=real ...]
+    tvae-calibrate ckpt=... data=real anchor.enabled=true   # the physics anchor first, then τ
     tvae-train ... calibration.enabled=true      # fit τ after training, before the test
 """
 
@@ -31,6 +32,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from tvae import metrics
+from tvae.anchor import AnchorError
 from tvae.checkpoint import FORMAT_KEY, read_checkpoint
 from tvae.checkpointing import save_atomically
 from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
@@ -214,9 +216,10 @@ def calibrate_checkpoint(ckpt_path: str | Path, out: str | Path | None, flights:
     return result
 
 
-def _validation_flights(cfg: DictConfig,
-                        config: dict[str, Any]) -> list[tuple[np.ndarray, np.ndarray]]:
-    """cfg.data's validation flights, on the checkpoint's grid (else a ValueError)."""
+def _flights(cfg: DictConfig, config: dict[str, Any]
+             ) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+    """cfg.data's training and validation flights, on the checkpoint's grid (else a
+    ValueError)."""
     silence_benign_warnings()
     dm = instantiate(cfg, "data")
     dm.setup("fit")
@@ -227,21 +230,31 @@ def _validation_flights(cfg: DictConfig,
                          f"is not the model's ({config['n_steps']} steps of {config['dt']:.4g} "
                          f"s, D = {config['dim']}): give the data it was trained on (data=real, "
                          "data.horizon, data.rate_hz)")
-    return [(f.times, f.positions) for f in dm.val_flights]
+    return {split: [(f.times, f.positions) for f in getattr(dm, f"{split}_flights")]
+            for split in ("train", "val")}
 
 
 def calibrate(cfg: DictConfig) -> Calibration:
     """`tvae-calibrate`: fit τ for cfg.ckpt on cfg.data's validation flights (or take
     cfg.temperature) and write the checkpoint with it to cfg.out (default: <ckpt
-    stem>.calibrated.ckpt beside it)."""
+    stem>.calibrated.ckpt beside it); with anchor.enabled, fit the physics anchor first
+    (`tvae.anchor`: the ball model on the training flights), as training does."""
     if not cfg.get("ckpt"):
         raise ValueError("give the checkpoint to calibrate: ckpt=<checkpoint path>")
     ckpt = Path(cfg.ckpt)
     out = Path(cfg.out) if cfg.get("out") else ckpt.with_name(f"{ckpt.stem}.calibrated.ckpt")
     config, _ = tvae_parts(read_checkpoint(ckpt), str(ckpt))  # before any data is read
+    flights = _flights(cfg, config)
+    if cfg.anchor.enabled:
+        from tvae.anchor import anchor_checkpoint
+
+        anchored = anchor_checkpoint(ckpt, out, flights["train"], flights["val"],
+                                     list(cfg.anchor.given), int(cfg.anchor.n_samples),
+                                     int(cfg.anchor.seed))
+        print(anchored.describe())
+        ckpt = out
     settings = cfg.calibration
-    result = calibrate_checkpoint(ckpt, out, _validation_flights(cfg, config),
-                                  list(settings.given),
+    result = calibrate_checkpoint(ckpt, out, flights["val"], list(settings.given),
                                   int(settings.n_samples), int(settings.seed),
                                   int(settings.repeats), cfg.get("temperature"))
     print(result.describe())
@@ -253,7 +266,7 @@ def calibrate(cfg: DictConfig) -> Calibration:
 def main(cfg: DictConfig) -> float:
     try:
         return calibrate(cfg).temperature
-    except CalibrationError as exc:
+    except (CalibrationError, AnchorError) as exc:
         raise SystemExit(f"tvae-calibrate: {exc}") from None
 
 
