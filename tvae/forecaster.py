@@ -159,20 +159,15 @@ def forecaster_class(kind: str) -> type:
     return getattr(importlib.import_module(module), name)
 
 
-def build_forecaster(kind: str, config: Mapping[str, Any]) -> torch.nn.Module:
-    """The forecaster of `kind` from its config as a plain dict."""
+def build_forecaster(kind: str, config: Mapping[str, Any],
+                     state: Mapping[str, torch.Tensor] | None = None) -> torch.nn.Module:
+    """The forecaster of `kind` from its config as a plain dict, with the weights `state` (its
+    state dict) when given."""
     cls = forecaster_class(kind)
-    return cls(cls.Config.from_dict(config))
-
-
-def with_config(forecaster: torch.nn.Module, kind: str, config: Mapping[str, Any]
-                ) -> torch.nn.Module:
-    """A copy of a forecaster of `kind` with its weights but another config: the post-hoc
-    prediction settings (latent temperature, physics anchor) fitted after training."""
-    fresh = build_forecaster(kind, config)
-    fresh.load_state_dict(forecaster.state_dict())
-    tensor = next(iter([*forecaster.parameters(), *forecaster.buffers()]), None)
-    return fresh if tensor is None else fresh.to(tensor.device)
+    forecaster = cls(cls.Config.from_dict(config))
+    if state is not None:
+        forecaster.load_state_dict(state)
+    return forecaster
 
 
 def _coerce(name: str, value: Any, hint: Any) -> Any:

@@ -253,6 +253,4 @@ def build_predictor(kind: str, config: dict[str, Any], state: dict[str, torch.Te
                     dtype: torch.dtype = torch.float32) -> Predictor:
     """The predictor of a `kind` forecaster built from its config (a plain dict) with the
     weights `state` (its state dict)."""
-    forecaster = build_forecaster(kind, config)
-    forecaster.load_state_dict(state)
-    return Predictor(forecaster.to(device), kind, dtype)
+    return Predictor(build_forecaster(kind, config, state).to(device), kind, dtype)

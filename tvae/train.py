@@ -24,7 +24,7 @@ from omegaconf import DictConfig
 from tvae.checkpoint import check_resumable, read_checkpoint
 from tvae.checkpointing import AtomicCheckpointIO
 from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
-from tvae.forecaster import FlightData, with_config
+from tvae.forecaster import FlightData, build_forecaster
 from tvae.models import ForecastModule
 from tvae.nets.tvae import TVAEConfig
 from tvae.run_summary import log_headline_metrics, log_summary_params
@@ -196,7 +196,8 @@ def _post_hoc(step: str, error: type[Exception], fit: Callable[[], Any], trainer
         return out
     config = TVAEConfig.from_dict(read_checkpoint(best)["hyper_parameters"]["config"])
     if config != model.forecaster.config:
-        model.forecaster = with_config(model.forecaster, model.kind, config.to_dict())
+        model.forecaster = build_forecaster(model.kind, config.to_dict(),
+                                            model.forecaster.state_dict()).to(model.device)
         model.hparams["config"] = model.forecaster.config.to_dict()
     return out
 

@@ -15,7 +15,6 @@ from torch import nn
 from tvae.forecaster import ForecasterConfig
 from tvae.nets.common import Standardizer, gaussian_nll, mlp
 from tvae.nets.tvae_sampler import LOGVAR_MAX, TVAESampler
-from tvae.physics.ball import BallPhysics
 
 
 @dataclass(frozen=True)
@@ -60,12 +59,13 @@ class TVAEConfig(ForecasterConfig):
             raise ValueError(f"anchor_given must be increasing positive numbers of given "
                              f"observations and anchor_weight one weight in [0, 1] for each, "
                              f"got {list(given)} and {list(weight)}")
-        if given and self.dim != 3:
-            raise ValueError(f"a physics anchor (anchor_given) needs 3-D positions, got D = "
-                             f"{self.dim}")
-        if given:  # the ball model's own checks
-            BallPhysics(drag=self.anchor_drag, bounce=self.anchor_bounce,
-                        table_z=self.anchor_table_z)
+        if given:  # the ball model's own checks, named as the anchor's
+            from tvae.anchor import PhysicsAnchor  # not at import: see TrajectoryVAE
+
+            try:
+                PhysicsAnchor.of(self)
+            except ValueError as exc:
+                raise ValueError(f"physics anchor (anchor_*): {exc}") from None
 
 
 class TrajectoryVAE(nn.Module):

@@ -29,12 +29,17 @@ def polynomial_posterior(
     y ~ N(poly(t), noise_std²). Returns the mean (k+1, D) (position at t_eval is [0],
     velocity [1]) and the Cholesky factor (k+1, k+1) of the covariance every axis shares.
     """
-    tau = t - t_eval
-    phi = tau[:, None] ** np.arange(degree + 1)  # (N, k+1)
+    phi = powers(t - t_eval, degree)  # (N, k+1)
     precision = phi.T @ phi / noise_std**2 + np.eye(degree + 1) / prior_var
     cov = np.linalg.inv(precision)
     mean = cov @ phi.T @ y / noise_std**2  # (k+1, D)
     return mean, np.linalg.cholesky(0.5 * (cov + cov.T))
+
+
+def powers(tau: np.ndarray, degree: int) -> np.ndarray:
+    """(...,) times from the expansion point → (..., k+1) their powers 0 … k: the design
+    matrix of a polynomial in them."""
+    return tau[..., None] ** np.arange(degree + 1)
 
 
 def draw_coefficients(mean: np.ndarray, chol: np.ndarray, n_samples: int,
@@ -53,7 +58,7 @@ def _local_quadratics(t: np.ndarray, y: np.ndarray, width: int) -> tuple[np.ndar
     yw = np.lib.stride_tricks.sliding_window_view(y, width, axis=0)  # (W, D, w)
     centre = tw[:, width // 2]
     tau = tw - centre[:, None]
-    phi = tau[..., None] ** np.arange(3)  # (W, w, 3)
+    phi = powers(tau, 2)  # (W, w, 3)
     gram = np.einsum("wik,wil->wkl", phi, phi)
     rhs = np.einsum("wik,wdi->wkd", phi, yw)
     coef = np.linalg.solve(gram, rhs)  # (W, 3, D)

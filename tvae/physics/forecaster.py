@@ -17,7 +17,12 @@ from torch import nn
 from tvae.forecaster import ForecasterConfig
 from tvae.nets.common import gaussian_nll
 from tvae.physics.ball import BallPhysics
-from tvae.physics.fit import draw_coefficients, fit_ball_physics, polynomial_posterior
+from tvae.physics.fit import (
+    draw_coefficients,
+    fit_ball_physics,
+    polynomial_posterior,
+    powers,
+)
 
 # the integrator's default step (s): ~2e-5 m from the step-by-step solution at 100 and 180 Hz
 # (RK4 with quintic Hermite interpolation between steps, see `BallPhysics.integrate`)
@@ -211,8 +216,8 @@ class PhysicsForecaster(nn.Module):
                 starts[b] = idx[len(idx) // 2] if self.state_at == "middle" else idx[0]
                 mean, chol = polynomial_posterior(grid_t[idx], vals[b, idx], grid_t[starts[b]],
                                                   self.degree, self.prior_var, self.noise_std)
-                tau = (grid_t[idx] - grid_t[starts[b]])[:, None] ** np.arange(self.degree + 1)
-                miss = np.linalg.norm(vals[b, idx] - tau @ mean, axis=1)
+                fitted = powers(grid_t[idx] - grid_t[starts[b]], self.degree) @ mean
+                miss = np.linalg.norm(vals[b, idx] - fitted, axis=1)
                 worst = int(np.argmax(miss))
                 if miss[worst] <= gate or len(idx) <= self.min_observations:
                     break
@@ -231,13 +236,12 @@ class PhysicsForecaster(nn.Module):
         flown = self.physics.integrate(coef[:, :, 0], coef[:, :, 1], span, self.dt,
                                        self.stride, fit.bounced)  # (S, B, span, 3)
         out = np.empty((n_samples, batch, T, 3))
-        powers = np.arange(self.degree + 1)
         for b in range(batch):
             s = starts[b]
             out[:, b, s:] = flown[:, b, : T - s]
             if s > 0:  # before the state: the sampled polynomial itself
-                tau = (grid_t[:s] - grid_t[s])[:, None] ** powers  # (s, k+1)
-                out[:, b, :s] = np.einsum("tk,skd->std", tau, coef[:, b])
+                out[:, b, :s] = np.einsum("tk,skd->std", powers(grid_t[:s] - grid_t[s],
+                                                                self.degree), coef[:, b])
         return out
 
 
