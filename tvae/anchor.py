@@ -42,6 +42,7 @@ Flights = Sequence[tuple[np.ndarray, np.ndarray]]
 # the TVAE config's fields that hold the anchor; no knots: not anchored
 FIELDS = ("anchor_given", "anchor_weight", "anchor_drag", "anchor_bounce", "anchor_table_z")
 UNANCHORED = {"anchor_given": [], "anchor_weight": []}
+GIVEN = (10, 20, 30, 50, 75, 100)  # default knots (conf/anchor/default.yaml has the same)
 
 
 class AnchorError(ValueError):
@@ -122,7 +123,7 @@ class AnchorFit:
 
 
 def fit_anchor(config: dict[str, Any], state: dict[str, Any], train_flights: Flights,
-               val_flights: Flights, given: Sequence[int] = (10, 20, 30, 50, 75, 100),
+               val_flights: Flights, given: Sequence[int] = GIVEN,
                n_samples: int = 30, seed: int = 0) -> AnchorFit:
     """The anchor of a TVAE (config and forecaster state dict; any anchor it has is
     replaced): the ball model fitted on `train_flights`, the weights at `given` on
@@ -182,7 +183,7 @@ def fit_anchor(config: dict[str, Any], state: dict[str, Any], train_flights: Fli
 
 
 def anchor_checkpoint(ckpt_path: str | Path, out: str | Path | None, train_flights: Flights,
-                      val_flights: Flights, given: Sequence[int] = (10, 20, 30, 50, 75, 100),
+                      val_flights: Flights, given: Sequence[int] = GIVEN,
                       n_samples: int = 30, seed: int = 0) -> AnchorFit:
     """Fit the anchor of the TVAE checkpoint at `ckpt_path` and write the checkpoint with it
     to `out` (atomically; None: write nothing)."""
