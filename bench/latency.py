@@ -3,6 +3,10 @@ nothing; run it on a quiet machine).
 
     python bench/latency.py                       # default-size models, random weights
     python bench/latency.py --ckpt best.ckpt      # a trained TVAE checkpoint instead
+
+Use a trained checkpoint (`make train`'s) for the TVAE figures: a trained decoder leaves most
+output-layer inputs dead in every sample of a trajectory, and the predictor skips them
+(`tvae.nets.tvae_sampler._addmm_live`); random weights leave most of them live.
     python bench/latency.py --calls 20            # a smoke run
 
 The query: one simulated flight, --given (30) observations, the rest of the horizon asked for
@@ -37,6 +41,7 @@ from models import (  # noqa: E402
     VARIANTS,
     data_spec,
     flight,
+    flights,
     time_calls,
     time_interleaved,
     write_checkpoint,
@@ -157,14 +162,17 @@ def main() -> None:
                     _print(label, {"predict": time_calls(lambda p=p, pred=pred: p.predict(
                         times[:args.given], obs[:args.given], pred, args.samples),
                         args.calls)}, ours="predict")
-                _batch(label, p, args, times, obs)
+                _batch(label, p, args)
 
 
-def _batch(label: str, p: Predictor, args, times, obs) -> None:
+def _batch(label: str, p: Predictor, args) -> None:
+    """A batch of different flights (the same flight repeated would flatter the live-unit
+    product, `tvae.nets.tvae_sampler._addmm_live`: its samples share their live units)."""
     g, b = args.given, args.batch
-    pred = times[0] + np.arange(g, p.n_steps) * p.dt
-    many = time_calls(lambda: p.predict_batch([times[:g]] * b, [obs[:g]] * b, [pred] * b,
-                                              n_samples=args.samples),
+    batch = flights(b, seed=11)
+    times, obs = [t[:g] for t, _ in batch], [y[:g] for _, y in batch]
+    pred = [t[0] + np.arange(g, p.n_steps) * p.dt for t, _ in batch]
+    many = time_calls(lambda: p.predict_batch(times, obs, pred, n_samples=args.samples),
                       max(args.calls // 20, 5), warmup=3)
     print(f"{label:16s} batch of {b}: median {np.median(many):7.2f} ms = "
           f"{b / np.median(many) * 1e3:7.0f} predictions/s")

@@ -40,8 +40,13 @@ def write_checkpoint(name: str, path: Path, spec: dict, seed: int = 0) -> Path:
 
 def flight(seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
     """One simulated flight: times (N,), positions (N, 3)."""
-    f = SimDataModule(n_train=2, n_test=1).simulator.simulate(1, seed=seed)[0]
-    return f.times, f.positions
+    return flights(1, seed)[0]
+
+
+def flights(n: int, seed: int = 7) -> list[tuple[np.ndarray, np.ndarray]]:
+    """n different simulated flights, each times (N,), positions (N, 3)."""
+    return [(f.times, f.positions)
+            for f in SimDataModule(n_train=2, n_test=1).simulator.simulate(n, seed=seed)]
 
 
 def time_calls(fn, calls: int, warmup: int = 20) -> np.ndarray:

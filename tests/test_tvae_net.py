@@ -143,6 +143,41 @@ def test_decoding_some_steps_equals_those_rows_of_the_full_grid(steps):
     torch.testing.assert_close(some, full[:, :, steps], rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.parametrize("steps", [None, [2, 3, 4, 5, 6, 7], [0, 11]])
+def test_output_layer_over_live_units_only_is_the_same_function(steps):
+    """With most of the output layer's inputs dead in every sample, the sampler multiplies only
+    the live ones (whole grid, a block of steps, scattered steps): same samples as the plain
+    module calls, to float32 rounding."""
+    net = _net().eval()
+    with torch.no_grad():
+        net.z_in.bias[:12] = -1e3  # 12 of the 16 units below the output layer never fire
+    b, eps = _batch(), torch.randn(7, 5, 4)
+    with torch.no_grad():
+        want = net.decode_draws(b["inputs"], b["input_mask"], eps)
+        got = net.sampler().sample_steps(b["inputs"], b["input_mask"], eps,
+                                         None if steps is None else np.array(steps))
+    torch.testing.assert_close(got, want if steps is None else want[:, :, steps],
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_dead_units_are_left_out_of_the_product_and_nan_units_are_not():
+    """Observable through the weights: rows of dead units may hold anything (here NaN) without
+    reaching the output, while a NaN input unit is live and reaches it."""
+    from tvae.nets.tvae_sampler import LIVE_FRACTION, _addmm_live
+
+    torch.manual_seed(0)
+    h, w, bias = torch.randn(30, 64).relu(), torch.randn(64, 9), torch.randn(9)
+    h[:, :40] = 0.0  # 24 of 64 live
+    w[:40] = float("nan")
+    got = _addmm_live(bias, h, w)
+    torch.testing.assert_close(got, torch.addmm(bias, h[:, 40:], w[40:]))
+    h[3, 50] = float("nan")
+    assert _addmm_live(bias, h, w)[3].isnan().all() and _addmm_live(bias, h, w)[4].isfinite().all()
+    assert torch.equal(_addmm_live(bias, torch.zeros(30, 64), w), bias.expand(30, -1))
+    h[:, :int(LIVE_FRACTION * 64) + 1] = 1.0  # mostly live: the plain product
+    assert _addmm_live(bias, h, w).isnan().all()
+
+
 def test_first_layers_over_the_observed_span_and_step_by_step_equal_the_dense_sum():
     net = _net().eval()
     b = _batch()

@@ -12,7 +12,8 @@ nn.Module calls and layout copies costs as much as the arithmetic. So the sample
   trajectory, not once per sample;
 - the output layer in the layout that multiplies fastest for its dtype: MKL's (in, out) in
   float32, with the de-standardisation folded in, restricted to the asked grid steps; in
-  bfloat16 oneDNN's packed AMX layout, all steps at once (cheaper than a restricted addmm).
+  bfloat16 oneDNN's packed AMX layout, all steps at once (cheaper than a restricted addmm);
+  in float32 it multiplies only the units that are live (non-zero) in some sample.
 Its tensors are copies (about twice the model's size: the output layer is kept in two layouts),
 rebuilt when the model's weights change (`TrajectoryVAE.sampler`).
 Shapes: B trajectories, S samples, T grid steps, D dimensions, Z latent size, R decoded steps.
@@ -32,6 +33,9 @@ if TYPE_CHECKING:
     from tvae.nets.tvae import TrajectoryVAE
 
 LOGVAR_MAX = 20.0  # cap of the latent log-variance when sampling for predictions
+# the output layer skips its input's dead units where at most this fraction is live: copying
+# a live weight row costs ~1/6 of multiplying it (30 samples, measured on an AVX2 core)
+LIVE_FRACTION = 0.75
 
 
 def _dense(net: nn.Module) -> list[nn.Linear]:
@@ -170,12 +174,12 @@ class TVAESampler:
                                                    self.packed, self.b_out, "none", [], "")
             y = torch.addcmul(self.loc[units], y[:, units], self.scale[units])
         elif isinstance(units, slice):  # a block of steps: the dtype's fast product
-            y = torch.addmm(self.b_out[units], h.flatten(0, 1).to(self.dtype),
+            y = _addmm_live(self.b_out[units], h.flatten(0, 1).to(self.dtype),
                             self.w_out[:, units])
             if not self.fold:
                 y = torch.addcmul(self.loc[units], y, self.scale[units])
         else:  # a few scattered steps: a small float32 product (bfloat16 gains nothing there)
-            y = torch.addmm(self.b_out.index_select(0, units).float(), h.flatten(0, 1).float(),
+            y = _addmm_live(self.b_out.index_select(0, units).float(), h.flatten(0, 1).float(),
                             self.w_rows.index_select(0, units).float().t())
             if not self.fold:
                 y = torch.addcmul(self.loc.index_select(0, units), y,
@@ -215,6 +219,23 @@ def _packed(weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor | None:
         return packed
     except (AttributeError, RuntimeError, TypeError):
         return None
+
+
+def _addmm_live(bias: torch.Tensor, h: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """bias + h @ weight for h (N, W) the output of a ReLU, over its live units only.
+
+    Units that are zero in every row add nothing, and the samples of one trajectory leave
+    most units dead: 35-60 % of the default model's 1024 output-layer units are live in 30
+    samples (trained model, 10-60 given observations), so the product shrinks by as much
+    at the cost of copying the live weight rows. Where more than LIVE_FRACTION of the units
+    are live (an untrained model), or off the CPU (finding them would wait on the device),
+    it is the plain product. NaN units count as live, so that they reach the output."""
+    if h.device.type == "cpu" and h.dtype == torch.float32:
+        live = np.flatnonzero(h.detach().numpy().any(0))
+        if len(live) <= LIVE_FRACTION * h.shape[1]:
+            idx = torch.from_numpy(live)
+            return torch.addmm(bias, h.index_select(1, idx), weight.index_select(0, idx))
+    return torch.addmm(bias, h, weight)
 
 
 def _layers(h: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
