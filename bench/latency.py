@@ -8,6 +8,7 @@ Use a trained checkpoint (`make train`'s) for the TVAE figures: a trained decode
 output-layer inputs dead in every sample of a trajectory, and the predictor skips them
 (`tvae.nets.tvae_sampler._addmm_live`); random weights leave most of them live.
     python bench/latency.py --calls 20            # a smoke run
+    python bench/latency.py --dtypes float32      # no bfloat16 rows (slow where emulated)
 
 The query: one simulated flight, --given (30) observations, the rest of the horizon asked for
 at every grid step (186 steps by default), --samples (30) samples, one CPU thread, --calls
@@ -136,6 +137,8 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=30)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--models", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--dtypes", nargs="*", default=["float32", "bfloat16"],
+                        choices=["float32", "bfloat16"], help="the TVAE's decoder dtypes")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     times, obs = flight()
@@ -146,10 +149,10 @@ def main() -> None:
         for name in args.models:
             ckpt = Path(args.ckpt) if args.ckpt and name == "tvae" else \
                 write_checkpoint(name, Path(tmp) / f"{name}.ckpt", spec)
-            dtypes = ("float32", "bfloat16") if VARIANTS[name][0] == "tvae" else ("float32",)
-            for dtype in dtypes:
+            tvae = VARIANTS[name][0] == "tvae"
+            for dtype in args.dtypes if tvae else ["float32"]:
                 p = load_predictor(ckpt, dtype=dtype)
-                label = f"{name}/{dtype}" if len(dtypes) > 1 else name
+                label = f"{name}/{dtype}" if tvae else name
                 if p.kind == "tvae":
                     rows = tvae_rows(p, ckpt if dtype == "float32" else None, args, times, obs)
                     _print(label, rows)

@@ -13,7 +13,8 @@ nn.Module calls and layout copies costs as much as the arithmetic. So the sample
 - the output layer in the layout that multiplies fastest for its dtype: MKL's (in, out) in
   float32, with the de-standardisation folded in, restricted to the asked grid steps; in
   bfloat16 oneDNN's packed AMX layout, all steps at once (cheaper than a restricted addmm);
-  in float32 it multiplies only the units that are live (non-zero) in some sample.
+  a block of steps in float32 multiplies only the units that are live (non-zero) in some
+  sample.
 Its tensors are copies (about twice the model's size: the output layer is kept in two layouts),
 rebuilt when the model's weights change (`TrajectoryVAE.sampler`).
 Shapes: B trajectories, S samples, T grid steps, D dimensions, Z latent size, R decoded steps.
@@ -179,7 +180,7 @@ class TVAESampler:
             if not self.fold:
                 y = torch.addcmul(self.loc[units], y, self.scale[units])
         else:  # a few scattered steps: a small float32 product (bfloat16 gains nothing there)
-            y = _addmm_live(self.b_out.index_select(0, units).float(), h.flatten(0, 1).float(),
+            y = torch.addmm(self.b_out.index_select(0, units).float(), h.flatten(0, 1).float(),
                             self.w_rows.index_select(0, units).float().t())
             if not self.fold:
                 y = torch.addcmul(self.loc.index_select(0, units), y,
