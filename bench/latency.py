@@ -144,6 +144,7 @@ def main() -> None:
     times, obs = flight()
     print(f"torch {torch.__version__}, {args.threads} thread(s), {args.samples} samples, "
           f"{args.given} given observations, {args.calls} calls per row")
+    measured: dict[str, dict[str, np.ndarray]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         spec = data_spec()
         for name in args.models:
@@ -162,10 +163,39 @@ def main() -> None:
                               f"+moments = {ratio:.2f} (> 1: ours is faster)")
                 else:
                     pred = times[0] + np.arange(args.given, p.n_steps) * p.dt
-                    _print(label, {"predict": time_calls(lambda p=p, pred=pred: p.predict(
-                        times[:args.given], obs[:args.given], pred, args.samples),
-                        args.calls)}, ours="predict")
+                    rows = {"predict": time_calls(lambda p=p, pred=pred: p.predict(
+                        times[:args.given], obs[:args.given], pred, args.samples), args.calls)}
+                    _print(label, rows, ours="predict")
+                measured[label] = rows
                 _batch(label, p, args)
+    _targets(measured, trained=bool(args.ckpt))
+
+
+# issue 12's targets: (model/dtype, row, statistic, bound in ms); absolute times are for the
+# project's 2-core Xeon (AVX-512, AMX), one thread, the default TVAE trained by `make train`
+TARGETS = [("tvae/float32", "predict", "median", 0.6), ("tvae/float32", "predict", "p99", 1.0),
+           ("tvae/bfloat16", "predict", "median", 0.3), ("physics", "predict", "median", 1.0)]
+
+
+def _targets(measured: dict[str, dict[str, np.ndarray]], trained: bool) -> None:
+    """Each target of issue 12 whose rows were measured, with its value and met / missed."""
+    stat = {"median": np.median, "p99": lambda ms: np.percentile(ms, 99)}
+    lines = [(f"{label} {row} {name}", stat[name](measured[label][row]), f"<= {bound} ms",
+              stat[name](measured[label][row]) <= bound)
+             for label, row, name, bound in TARGETS if label in measured]
+    rows = measured.get("tvae/float32", {})
+    if "ort+numpy" in rows:
+        ratio = np.median(rows["ort+numpy"]) / np.median(rows["predict+moments"])
+        lines.append(("ORT + numpy / our predict+moments", ratio, "> 1", ratio > 1))
+    if "predict, 5 times" in rows:
+        ratio = np.median(rows["predict, 5 times"]) / np.median(rows["predict"])
+        lines.append(("5 times / whole horizon", ratio, "< 1", ratio < 1))
+    if not lines:
+        return
+    print("targets (issue 12; absolute times for the project's Xeon, one thread, the trained "
+          "default TVAE" + ("" if trained else ": these TVAE rows had random weights") + ")")
+    for what, value, bound, met in lines:
+        print(f"  {what:40s} {value:7.3f}  {bound:10s} {'met' if met else 'missed'}")
 
 
 def _batch(label: str, p: Predictor, args) -> None:
