@@ -108,9 +108,13 @@ data-size-%: $(STAMP)
 	$(BIN)/tvae-compare $(call RESULTS,size_$*) reference=physics \
 	  'hydra.run.dir=$(S2R)/size_$*/compare'
 
+# the newest `make train` checkpoint, where there is one: a TVAE's timing depends on its weights
+# (bench/latency.py's docstring); without one the benches build random-weight models
+TRAINED  = $(lastword $(sort $(wildcard outputs/train/*/checkpoints/best.ckpt)))
+
 bench: $(STAMP)
-	$(BIN)/python bench/latency.py $(ARGS)
-	$(BIN)/python bench/serve_roundtrip.py
+	$(BIN)/python bench/latency.py $(if $(TRAINED),--ckpt $(TRAINED)) $(ARGS)
+	$(BIN)/python bench/serve_roundtrip.py $(if $(TRAINED),--ckpt $(TRAINED))
 
 # the lean MLflow server on paths.mlflow_uri; prints each experiment's runs and chart URLs, e.g.
 #   make ui ARGS="--port 5001"
