@@ -14,7 +14,7 @@ from tests.conftest import TINY
 from tvae.anchor import AnchorError, PhysicsAnchor, anchor_checkpoint, fit_anchor
 from tvae.calibration import tvae_parts
 from tvae.checkpoint import read_checkpoint
-from tvae.forecaster import build_forecaster
+from tvae.forecaster import build_forecaster, flight_arrays
 from tvae.physics.forecaster import PhysicsConfig, PhysicsForecaster
 from tvae.train import run_training
 
@@ -127,7 +127,7 @@ def _flights(cfg, split: str):
 
     dm = hydra.utils.instantiate(cfg.data)
     dm.setup("fit")
-    return [(f.times, f.positions) for f in getattr(dm, f"{split}_flights")]
+    return flight_arrays(dm, split)
 
 
 def test_the_fit_prefers_the_exact_ball_model_on_simulated_flights(tiny_run, tmp_path):

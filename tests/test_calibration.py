@@ -19,6 +19,7 @@ from tvae.calibration import (
     calibrate_checkpoint,
 )
 from tvae.checkpoint import read_checkpoint
+from tvae.forecaster import flight_arrays
 from tvae.train import run_training
 
 GIVEN = (10, 30, 50)
@@ -47,7 +48,7 @@ def _variant(src: Path, dst: Path, tau: float | None = None, log_noise: float | 
 def _val_flights(cfg):
     dm = hydra.utils.instantiate(cfg.data)
     dm.setup("fit")
-    return [(f.times, f.positions) for f in dm.val_flights]
+    return flight_arrays(dm, "val")
 
 
 @pytest.fixture(scope="module")

@@ -36,6 +36,7 @@ from tvae.anchor import AnchorError
 from tvae.checkpoint import FORMAT_KEY, read_checkpoint
 from tvae.checkpointing import save_atomically
 from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
+from tvae.forecaster import flight_arrays
 from tvae.nets.tvae import TVAEConfig
 from tvae.predictor import Predictor, build_predictor
 
@@ -230,8 +231,7 @@ def _flights(cfg: DictConfig, config: dict[str, Any]
                          f"is not the model's ({config['n_steps']} steps of {config['dt']:.4g} "
                          f"s, D = {config['dim']}): give the data it was trained on (data=real, "
                          "data.horizon, data.rate_hz)")
-    return {split: [(f.times, f.positions) for f in getattr(dm, f"{split}_flights")]
-            for split in ("train", "val")}
+    return {split: flight_arrays(dm, split) for split in ("train", "val")}
 
 
 def calibrate(cfg: DictConfig) -> Calibration:

@@ -23,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from tvae import metrics, scoring
 from tvae.checkpoint import read_checkpoint
 from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
+from tvae.forecaster import flight_arrays
 from tvae.predictor import Predictor, load_predictor
 from tvae.report import END_STEPS, markdown_table, ratio_table, write_outputs
 
@@ -172,7 +173,7 @@ def _flights(cfg: DictConfig) -> tuple[list[tuple[np.ndarray, np.ndarray]], list
     silence_benign_warnings()
     dm = instantiate(cfg, "data")
     dm.setup("test")
-    flights = [(f.times, f.positions) for f in dm.test_flights]
+    flights = flight_arrays(dm, "test")
     if not flights:
         raise ValueError("the test set is empty")
     split = dm.split()

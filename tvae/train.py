@@ -24,7 +24,7 @@ from omegaconf import DictConfig
 from tvae.checkpoint import check_resumable, read_checkpoint
 from tvae.checkpointing import AtomicCheckpointIO
 from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
-from tvae.forecaster import FlightData, build_forecaster
+from tvae.forecaster import FlightData, build_forecaster, flight_arrays
 from tvae.models import ForecastModule
 from tvae.nets.tvae import TVAEConfig
 from tvae.run_summary import log_headline_metrics, log_summary_params
@@ -87,7 +87,7 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
         if model.trainable:
             trainer.fit(model, datamodule=datamodule, ckpt_path=ckpt_path)
         else:  # gradient-free (physics): estimate it, score it, save it
-            model.fit_directly(_flights(datamodule, "train"))
+            model.fit_directly(flight_arrays(datamodule, "train"))
             trainer.validate(model, datamodule=datamodule, verbose=False)
             if ckpt_cb is not None:
                 _save_fitted(trainer, ckpt_cb)
@@ -141,7 +141,7 @@ def _anchor(cfg: DictConfig, trainer: L.Trainer, model: ForecastModule, datamodu
 
     settings = cfg.anchor
     return _post_hoc("anchor", AnchorError, lambda: anchor_checkpoint(
-        best, best, _flights(datamodule, "train"), _flights(datamodule, "val"),
+        best, best, flight_arrays(datamodule, "train"), flight_arrays(datamodule, "val"),
         list(settings.given), int(settings.n_samples), int(settings.seed)),
         trainer, model, best, record)
 
@@ -154,14 +154,9 @@ def _calibrate(cfg: DictConfig, trainer: L.Trainer, model: ForecastModule, datam
 
     settings = cfg.calibration
     return _post_hoc("calibration", CalibrationError, lambda: calibrate_checkpoint(
-        best, best, _flights(datamodule, "val"), list(settings.given),
+        best, best, flight_arrays(datamodule, "val"), list(settings.given),
         int(settings.n_samples), int(settings.seed), int(settings.repeats)),
         trainer, model, best, record)
-
-
-def _flights(datamodule: FlightData, split: str) -> list[tuple[Any, Any]]:
-    """(times, positions) of a split's flights (train, val, test)."""
-    return [(f.times, f.positions) for f in getattr(datamodule, f"{split}_flights")]
 
 
 def _post_hoc(step: str, error: type[Exception], fit: Callable[[], Any], trainer: L.Trainer,
@@ -240,7 +235,7 @@ def _log_prediction_figure(record: RunRecord, best: str, datamodule: Any, cfg: D
     from tvae.predictor import load_predictor
 
     predictor = load_predictor(best)
-    flights = [(f.times, f.positions) for f in datamodule.test_flights[:cfg.plot_flights]]
+    flights = flight_arrays(datamodule, "test")[:cfg.plot_flights]
     fig = plot_predictions(predictor, flights, n_given=cfg.n_given, n_samples=cfg.n_samples,
                            title=f"{predictor.kind}: test flights, {cfg.n_given} given "
                                  "observations")
