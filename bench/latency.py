@@ -3,12 +3,12 @@ nothing; run it on a quiet machine).
 
     python bench/latency.py                       # default-size models, random weights
     python bench/latency.py --ckpt best.ckpt      # a trained TVAE checkpoint instead
-
-Use a trained checkpoint (`make train`'s) for the TVAE figures: a trained decoder leaves most
-output-layer inputs dead in every sample of a trajectory, and the predictor skips them
-(`tvae.nets.tvae_sampler._addmm_live`); random weights leave most of them live.
     python bench/latency.py --calls 20            # a smoke run
     python bench/latency.py --dtypes float32      # no bfloat16 rows (slow where emulated)
+
+Use a trained checkpoint (`make train`'s; `make bench` passes the newest) for the TVAE figures:
+a trained decoder leaves most output-layer inputs dead in every sample of a trajectory, and the
+predictor skips them (`tvae.nets.tvae_sampler._addmm_live`); random weights leave most live.
 
 The query: one simulated flight, --given (30) observations, the rest of the horizon asked for
 at every grid step (186 steps by default), --samples (30) samples, one CPU thread, --calls
@@ -158,9 +158,8 @@ def main() -> None:
                     rows = tvae_rows(p, ckpt if dtype == "float32" else None, args, times, obs)
                     _print(label, rows)
                     if "ort+numpy" in rows:
-                        ratio = np.median(rows["ort+numpy"]) / np.median(rows["predict+moments"])
                         print(f"{label:16s} ==> ONNX Runtime + numpy moments / our predict"
-                              f"+moments = {ratio:.2f} (> 1: ours is faster)")
+                              f"+moments = {_ort_ratio(rows):.2f} (> 1: ours is faster)")
                 else:
                     pred = times[0] + np.arange(args.given, p.n_steps) * p.dt
                     rows = {"predict": time_calls(lambda p=p, pred=pred: p.predict(
@@ -180,12 +179,12 @@ TARGETS = [("tvae/float32", "predict", "median", 0.6), ("tvae/float32", "predict
 def _targets(measured: dict[str, dict[str, np.ndarray]], trained: bool) -> None:
     """Each target of issue 12 whose rows were measured, with its value and met / missed."""
     stat = {"median": np.median, "p99": lambda ms: np.percentile(ms, 99)}
-    lines = [(f"{label} {row} {name}", stat[name](measured[label][row]), f"<= {bound} ms",
-              stat[name](measured[label][row]) <= bound)
-             for label, row, name, bound in TARGETS if label in measured]
+    values = [(f"{label} {row} {name}", stat[name](measured[label][row]), bound)
+              for label, row, name, bound in TARGETS if label in measured]
+    lines = [(what, value, f"<= {bound} ms", value <= bound) for what, value, bound in values]
     rows = measured.get("tvae/float32", {})
     if "ort+numpy" in rows:
-        ratio = np.median(rows["ort+numpy"]) / np.median(rows["predict+moments"])
+        ratio = _ort_ratio(rows)
         lines.append(("ORT + numpy / our predict+moments", ratio, "> 1", ratio > 1))
     if "predict, 5 times" in rows:
         ratio = np.median(rows["predict, 5 times"]) / np.median(rows["predict"])
@@ -196,6 +195,11 @@ def _targets(measured: dict[str, dict[str, np.ndarray]], trained: bool) -> None:
           "default TVAE" + ("" if trained else ": these TVAE rows had random weights") + ")")
     for what, value, bound, met in lines:
         print(f"  {what:40s} {value:7.3f}  {bound:10s} {'met' if met else 'missed'}")
+
+
+def _ort_ratio(rows: dict[str, np.ndarray]) -> float:
+    """ONNX Runtime + numpy moments' median over our predict + moments' (> 1: ours faster)."""
+    return float(np.median(rows["ort+numpy"]) / np.median(rows["predict+moments"]))
 
 
 def _batch(label: str, p: Predictor, args) -> None:
