@@ -10,6 +10,7 @@ does to velocity and spin is in `tvae.physics.bounce`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -149,8 +150,7 @@ def _integrate(
     if int(stride) != stride or stride < 1:
         raise ValueError(f"stride must be a positive integer, got {stride}")
     batch = pos.shape[:-1]
-    pos, vel = pos.reshape(-1, 3), vel.reshape(-1, 3)
-    n = pos.shape[0]
+    n = int(np.prod(batch))
     spin = None
     if spin0 is not None:
         spin = np.array(np.broadcast_to(spin0, (*batch, 3)), dtype=np.float64).reshape(-1, 3)
@@ -162,8 +162,8 @@ def _integrate(
     rows = _Rows.of(physics)
     lift = rows.lift(spin)
     n_nodes = -(-(n_steps - 1) // stride) + 1
-    node_pos = np.empty((n, n_nodes, 3))
-    node_vel, node_acc = np.empty_like(node_pos), np.empty_like(node_pos)
+    nodes = np.empty((n_nodes, 3, n, 3))  # (node, position | velocity | acceleration, N, 3)
+    nodes[0, 0], nodes[0, 1] = pos.reshape(-1, 3), vel.reshape(-1, 3)
     bounces = np.zeros(n, dtype=np.int64)
     if bounced is not None:
         bounces += np.broadcast_to(bounced, batch).reshape(-1)
@@ -171,35 +171,35 @@ def _integrate(
     # secant steps placing a contact: two suffice step by step (and keep the simulation what
     # it always was, bit for bit); a strided step needs four for ~1e-6 m
     refinements = 2 if stride == 1 else 4
+    stages, lengths = _Stages(n), _lengths(h)
     contacts = []  # (node, rows, contact fraction, contact position, v and a before, after)
     for j in range(n_nodes):
-        acc = _acceleration(vel, rows, lift)
-        node_pos[:, j], node_vel[:, j], node_acc[:, j] = pos, vel, acc
+        node = nodes[j]
+        _acceleration(node[1], rows, lift, node[2], stages.speed)
         if j == n_nodes - 1:
             break
-        new_pos, new_vel = _rk4(pos, vel, h, rows, lift, acc)
-        if n and new_pos[:, 2].min() < lowest_table:
-            hit = (new_pos[:, 2] < rows.table_z) & (new_vel[:, 2] < 0)
+        new = _rk4(node, lengths, rows, lift, stages, out=nodes[j + 1, :2])
+        if n and new[0, :, 2].min() < lowest_table:
+            hit = (new[0, :, 2] < rows.table_z) & (new[1, :, 2] < 0)
             hit &= bounces < rows.max_bounces
             if hit.any():
                 idx = np.flatnonzero(hit)
-                new_pos[idx], new_vel[idx], spin_out, contact = _bounce_step(
-                    (pos[idx], vel[idx], acc[idx]), new_pos[idx, 2],
-                    None if spin is None else spin[idx], _take(h, idx), rows.take(idx),
-                    None if lift is None else lift[idx], refinements)
+                new[:, idx], spin_out, contact = _bounce_step(
+                    node[:, idx], new[0, idx, 2], None if spin is None else spin[idx],
+                    _take(h, idx), rows.take(idx), None if lift is None else lift[idx],
+                    refinements)
                 if spin_out is not None:
-                    spin = np.zeros_like(pos) if spin is None else spin
+                    spin = np.zeros((n, 3)) if spin is None else spin
                     spin[idx] = spin_out
                     lift = rows.lift(spin)
                 bounces[idx] += 1
                 contacts.append((j, idx, *contact))
-        pos, vel = new_pos, new_vel
     if stride == 1:
-        return node_pos[:, :n_steps].reshape(*batch, n_steps, 3)
-    nodes = (node_pos, node_vel, node_acc)
-    out = _hermite_grid(nodes, n_steps, stride, np.reshape(h, (-1, 1, 1)))
-    for j, idx, *contact in contacts:
-        _patch_contact(out, nodes, j, idx, contact, stride, _take(h, idx))
+        out = nodes[:n_steps, 0].transpose(1, 0, 2)
+    else:
+        out = _hermite_grid(nodes, n_steps, stride, h)
+        for j, idx, *contact in contacts:
+            _patch_contact(out, nodes, j, idx, contact, stride, _take(h, idx))
     return out.reshape(*batch, n_steps, 3)
 
 
@@ -210,60 +210,114 @@ def _take(values: np.ndarray | float, rows: np.ndarray) -> np.ndarray | float:
 
 
 def _bounce_step(
-    start: tuple[np.ndarray, ...], free_z: np.ndarray, spin: np.ndarray | None, h: np.ndarray,
+    start: np.ndarray, free_z: np.ndarray, spin: np.ndarray | None, h: np.ndarray | float,
     rows: _Rows, lift: np.ndarray | None, refinements: int,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, tuple[np.ndarray, ...]]:
+) -> tuple[np.ndarray, np.ndarray | None, tuple[np.ndarray, ...]]:
     """A step of length h (a float or (R, 1)) in which the ball reaches the table: fly to the
     contact (found by linear interpolation of z between the step's start and `free_z`, its
     end height had there been no table, then `refinements` secant steps), bounce, fly the
-    rest of it. start: the step's initial position, velocity and acceleration (R, 3).
+    rest of it. start: the step's initial position, velocity and acceleration (3, R, 3).
 
-    Returns the end state, the spin after the bounce and the contact: (fraction of h,
-    position, velocity and acceleration before the bounce, and after it)."""
-    pos, vel, acc = start
-    z0 = pos[:, 2] - rows.table_z
+    Returns the end position and velocity (2, R, 3), the spin after the bounce and the
+    contact: (fraction of h, position, velocity and acceleration before the bounce, and
+    after it)."""
+    stages = _Stages(start.shape[1])
+    z0 = start[0, :, 2] - rows.table_z
     frac = z0 / (z0 - (free_z - rows.table_z))
     for _ in range(refinements):  # secant steps between the step start and the estimate
-        z_f = _rk4(pos, vel, frac[:, None] * h, rows, lift, acc)[0][:, 2] - rows.table_z
+        z_f = _rk4(start, _lengths(frac[:, None] * h), rows, lift, stages)[0, :, 2] - \
+            rows.table_z
         frac = np.clip(frac * z0 / np.where(z0 != z_f, z0 - z_f, 1.0), 0.0, 1.0)
     hc = frac[:, None] * h
-    cpos, v_in = _rk4(pos, vel, hc, rows, lift, acc)
+    cpos, v_in = _rk4(start, _lengths(hc), rows, lift, stages)
     cpos[:, 2] = rows.table_z
-    v_out, spin_out = rebound(v_in, spin, rows.bounce, rows.friction, rows.radius)
+    after = np.empty_like(start)  # the state just after the bounce: (3, R, 3)
+    after[0] = cpos
+    after[1], spin_out = rebound(v_in, spin, rows.bounce, rows.friction, rows.radius)
     lift_out = rows.lift(spin_out)
-    end_pos, end_vel = _rk4(cpos, v_out, h - hc, rows, lift_out)
-    contact = (frac, cpos, v_in, _acceleration(v_in, rows, lift), v_out,
-               _acceleration(v_out, rows, lift_out))
-    return end_pos, end_vel, spin_out, contact
+    _acceleration(after[1], rows, lift_out, after[2], stages.speed)
+    end = _rk4(after, _lengths(h - hc), rows, lift_out, stages)
+    contact = (frac, cpos, v_in, _acceleration(v_in, rows, lift), after[1], after[2])
+    return end, spin_out, contact
+
+
+class _Stages:
+    """Scratch arrays for RK4 steps of N rows, reused step after step: on arrays this small
+    numpy's cost is per call, not per element, so the loop writes into them instead of
+    allocating."""
+
+    def __init__(self, n: int) -> None:
+        self.k = np.empty((4, 2, n, 3))  # (stage, velocity | acceleration, N, 3)
+        self.total = np.empty((2, n, 3))
+        self.term = np.empty((2, n, 3))
+        self.speed = _Speed(n)
+
+
+class _Speed:
+    """Scratch for ‖v‖ of N velocities, with its views made once."""
+
+    def __init__(self, n: int) -> None:
+        self.squares = np.empty((n, 3))
+        self.x2, self.y2, self.z2 = self.squares.T
+        self.column = np.empty((n, 1))  # (N, 1)
+        self.flat = self.column[:, 0]  # (N,), the same memory
+
+
+def _lengths(h: np.ndarray | float) -> tuple:
+    """A step length h (a float or (N, 1)) with the h / 2 and h / 6 of its RK4 step."""
+    return h, 0.5 * h, h / 6
 
 
 def _rk4(
-    pos: np.ndarray, vel: np.ndarray, h: np.ndarray, rows: _Rows, lift: np.ndarray | None,
-    a1: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """One classical Runge-Kutta step of (ẋ, v̇) = (v, a(v)), h a float or (N, 1); `a1`: the
-    acceleration at the start when known. The spin is constant in flight, so k_m ω (`lift`)
-    is too."""
-    a1 = _acceleration(vel, rows, lift) if a1 is None else a1
-    v2 = vel + 0.5 * h * a1
-    a2 = _acceleration(v2, rows, lift)
-    v3 = vel + 0.5 * h * a2
-    a3 = _acceleration(v3, rows, lift)
-    v4 = vel + h * a3
-    a4 = _acceleration(v4, rows, lift)
-    pos = pos + (h / 6) * (vel + 2 * v2 + 2 * v3 + v4)
-    vel = vel + (h / 6) * (a1 + 2 * a2 + 2 * a3 + a4)
-    return pos, vel
+    start: np.ndarray, lengths: tuple, rows: _Rows, lift: np.ndarray | None, stages: _Stages,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """One classical Runge-Kutta step of (ẋ, v̇) = (v, a(v)) from `start` (3, N, 3):
+    position, velocity and acceleration; `lengths` from `_lengths`. The spin is constant in
+    flight, so k_m ω (`lift`) is too. Returns the end position and velocity (2, N, 3), in
+    `out` when given.
+
+    The arithmetic, in this order, is that of x + h/6 (v1 + 2 v2 + 2 v3 + v4) and
+    v + h/6 (a1 + 2 a2 + 2 a3 + a4), v_i+1 = v + c_i h a_i, on both halves of the state at
+    once: the simulation's bits depend on it (see the tests)."""
+    step, half, sixth = lengths
+    k, term, total = stages.k, stages.term[1], stages.total
+    vel = start[1]
+    k[0] = start[1:]  # v1, a1
+    for i, c in ((1, half), (2, half), (3, step)):
+        np.multiply(k[i - 1, 1], c, out=term)
+        np.add(vel, term, out=k[i, 0])
+        _acceleration(k[i, 0], rows, lift, k[i, 1], stages.speed)
+    np.multiply(k[1], 2, out=total)
+    np.add(k[0], total, out=total)
+    np.multiply(k[2], 2, out=stages.term)
+    np.add(total, stages.term, out=total)
+    np.add(total, k[3], out=total)
+    np.multiply(total, sixth, out=total)
+    return np.add(start[:2], total, out=np.empty_like(total) if out is None else out)
 
 
-def _acceleration(vel: np.ndarray, rows: _Rows, lift: np.ndarray | None) -> np.ndarray:
-    speed = np.sqrt(np.einsum("ij,ij->i", vel, vel))[:, None]
-    acc = rows.g - rows.drag * speed * vel
+def _acceleration(vel: np.ndarray, rows: _Rows, lift: np.ndarray | None,
+                  out: np.ndarray | None = None, speed: _Speed | None = None) -> np.ndarray:
+    """g - k_d ‖v‖ v + k_m ω × v at velocities (N, 3), in `out` (N, 3) when given.
+
+    ‖v‖² is summed as (x² + z²) + y²: numpy's einsum("ij,ij->i") order, in which the
+    simulation was first written (bit for bit, see the tests), in three calls instead of its
+    slower one."""
+    out = np.empty_like(vel) if out is None else out
+    s = _Speed(len(vel)) if speed is None else speed
+    np.multiply(vel, vel, out=s.squares)
+    np.add(s.x2, s.z2, out=s.flat)
+    np.add(s.flat, s.y2, out=s.flat)
+    np.sqrt(s.column, out=s.column)
+    np.multiply(rows.drag, s.column, out=s.column)
+    np.multiply(s.column, vel, out=out)
+    np.subtract(rows.g, out, out=out)
     if lift is not None:  # Magnus: k_m ω × v
-        acc += np.stack([lift[:, 1] * vel[:, 2] - lift[:, 2] * vel[:, 1],
+        out += np.stack([lift[:, 1] * vel[:, 2] - lift[:, 2] * vel[:, 1],
                          lift[:, 2] * vel[:, 0] - lift[:, 0] * vel[:, 2],
                          lift[:, 0] * vel[:, 1] - lift[:, 1] * vel[:, 0]], axis=1)
-    return acc
+    return out
 
 
 def _quintic_basis(u: np.ndarray) -> np.ndarray:
@@ -276,25 +330,37 @@ def _quintic_basis(u: np.ndarray) -> np.ndarray:
                      -4 * u3 + 7 * u4 - 3 * u5, 0.5 * (u3 - 2 * u4 + u5)], axis=-1)
 
 
-def _hermite(start, end, u, length):
-    """Positions (..., n, 3) at u (n,) or (..., n) ∈ [0, 1] between states (position,
-    velocity, acceleration: each (..., 3)) `length` seconds apart ((...) broadcastable to
-    (..., 1)): quintic Hermite, exact for motions of degree ≤ 5 in time, so the strided
-    integrator's error between its nodes is O(h⁶)."""
+def _hermite_states(start, end, length):
+    """The quintic Hermite coefficients (..., 6, 3) between states (position, velocity,
+    acceleration: each (..., 3)) `length` seconds apart ((...) broadcastable to (..., 1)):
+    (p0, L v0, L² a0, p1, L v1, L² a1), for `_quintic_basis` weights. Exact for motions of
+    degree ≤ 5 in time, so the strided integrator's error between its nodes is O(h⁶)."""
     (p0, v0, a0), (p1, v1, a1) = start, end
-    x = np.stack([p0, length * v0, length**2 * a0, p1, length * v1, length**2 * a1], axis=-2)
-    return _quintic_basis(u) @ x  # (..., n, 6) @ (..., 6, 3)
+    return np.stack([p0, length * v0, length**2 * a0, p1, length * v1, length**2 * a1],
+                    axis=-2)
 
 
 def _hermite_grid(nodes, n_steps, stride, h):
-    """States (position, velocity, acceleration: each (N, nodes, 3)) every h ((N, 1, 1) or
-    (1, 1, 1)) → (N, n_steps, 3) positions every h / stride."""
-    start, end = [x[:, :-1] for x in nodes], [x[:, 1:] for x in nodes]
-    u = np.arange(stride) / stride
-    steps = _hermite(start, end, u, h)  # (N, nodes - 1, stride, 3)
-    n, segments, per, _ = steps.shape
-    out = np.concatenate([steps.reshape(n, segments * per, 3), nodes[0][:, -1:]], axis=1)
-    return out[:, :n_steps]
+    """Node states (nodes, position | velocity | acceleration, N, 3) every h (a float or
+    (N, 1)) → (N, n_steps, 3) positions every h / stride: `_hermite_states` of every step at
+    once, one product per step for all rows."""
+    h = np.reshape(h, (-1, 1))
+    scale = np.stack([np.ones_like(h), h, h**2])  # (3, N or 1, 1): p, L v, L² a
+    segments, n = len(nodes) - 1, nodes.shape[2]
+    x = np.empty((segments, 6, n, 3))
+    np.multiply(nodes[:-1], scale, out=x[:, :3])
+    np.multiply(nodes[1:], scale, out=x[:, 3:])
+    steps = _step_basis(stride) @ x.reshape(segments, 6, n * 3)  # (segments, stride, N·3)
+    out = np.concatenate([steps.reshape(segments * stride, n, 3), nodes[-1:, 0]])
+    return out[:n_steps].transpose(1, 0, 2)
+
+
+@functools.cache
+def _step_basis(stride: int) -> np.ndarray:
+    """`_quintic_basis` at the grid points of a step, (stride, 6), read-only."""
+    basis = _quintic_basis(np.arange(stride) / stride)
+    basis.flags.writeable = False
+    return basis
 
 
 def _patch_contact(out, nodes, j, rows, contact, stride, h):
@@ -305,9 +371,9 @@ def _patch_contact(out, nodes, j, rows, contact, stride, h):
     s = ((i - j * stride) / stride)[None, :]  # (1, n) position in the step
     f = frac[:, None]  # (R, 1)
     before = s < f
-    u_in = np.where(before, s / np.maximum(f, 1e-12), 0.0)  # (R, n)
-    u_out = np.where(before, 0.0, (s - f) / np.maximum(1 - f, 1e-12))
-    first = _hermite([x[rows, j] for x in nodes], (cpos, v_in, a_in), u_in, f * h)
-    second = _hermite((cpos, v_out, a_out), [x[rows, j + 1] for x in nodes], u_out,
-                      (1 - f) * h)
+    # (R, n, 6): the weights at each point's place in its part of the step
+    basis = _quintic_basis(np.where(before, s / np.maximum(f, 1e-12),
+                                    (s - f) / np.maximum(1 - f, 1e-12)))
+    first = basis @ _hermite_states(nodes[j][:, rows], (cpos, v_in, a_in), f * h)
+    second = basis @ _hermite_states((cpos, v_out, a_out), nodes[j + 1][:, rows], (1 - f) * h)
     out[rows[:, None], i[None, :]] = np.where(before[..., None], first, second)
