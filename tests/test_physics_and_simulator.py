@@ -1,6 +1,8 @@
 """Ball physics and the simulator: known trajectories, bounces, spin, domain randomisation,
 determinism."""
 
+import hashlib
+
 import hydra
 import numpy as np
 import pytest
@@ -149,6 +151,36 @@ def test_the_spin_free_simulation_is_unchanged_bit_for_bit():
         phys = BallPhysics(friction=0.0)
         np.testing.assert_array_equal(phys.integrate(pos, vel, 216, 1 / 180, stride, spin=0 * pos),
                                       phys.integrate(pos, vel, 216, 1 / 180, stride))
+
+
+# Computed before the integrator's RK4 moved into reused buffers (c3aa89f): the rewrite does
+# the same arithmetic in the same order, so spin, friction and per-flight parameters keep their
+# bits too. Step by step the integrator is elementwise IEEE arithmetic only, the same on every
+# CPU, so a digest of the whole output pins every bit of it (a point pin misses most one-ulp
+# changes); the strided one interpolates by BLAS products, whose bits may differ between CPUs,
+# so points. Flight 2's step 138 lies in its bounce step (interpolated on both sides).
+PER_FLIGHT_SEED_3_SHA256 = "58ec2c94e69d5ac5de791edc35f24a99b291e1c4b8255144530fc701e707bbdc"
+SPINNING_STRIDED_SEED_3 = {
+    (2, 138): [-2.087491169262175, 2.8797051056257184, 0.004148183761073652],
+    (4, 100): [-1.1069181335833718, 1.3520147221239416, 0.5886265308443859],
+}
+
+
+def test_spin_friction_and_per_flight_parameters_keep_their_bits():
+    rng = np.random.default_rng(3)
+    pos = rng.normal([0, 0, 0.3], [0.5, 1, 0.01], (6, 3))
+    vel = rng.normal([-1.4, 4.5, 2.3], 1.0, (6, 3))
+    spin = rng.normal(0, 80, (6, 3))
+    drag, friction = (0.1, 0.2, 0.15, 0.12, 0.18, 0.14), (0.2, 0.0, 0.3, 0.1, 0.25, 0.2)
+    physics = [BallPhysics(drag=d, friction=f) for d, f in zip(drag, friction, strict=True)]
+    dt = np.array([1 / 180, 1 / 120, 1 / 100, 1 / 150, 1 / 180, 1 / 110])
+    flights = integrate_flights(physics, pos, vel, 216, dt, spin)
+    assert (flights[:, :, 2].min(1) < 0.01).all()  # every flight bounced
+    assert hashlib.sha256(flights.tobytes()).hexdigest() == PER_FLIGHT_SEED_3_SHA256
+    phys = BallPhysics(drag=0.12, bounce=(0.85, 0.9, 0.8), friction=0.25)
+    strided = phys.integrate(pos, vel, 216, 1 / 180, 14, spin=spin)
+    for (i, j), xyz in SPINNING_STRIDED_SEED_3.items():
+        np.testing.assert_array_equal(strided[i, j], xyz)
 
 
 def test_the_default_sim_config_is_the_papers_simulator(make_cfg):

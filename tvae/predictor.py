@@ -180,8 +180,10 @@ class Predictor:
                 out = sampler.sample_steps(values, mask, eps, steps, span)
             anchor = getattr(self.forecaster, "anchor", None)
             return out if anchor is None else anchor.apply(out, values, mask, steps)
-        return self.forecaster.sample(values, mask, n_samples, None if seed is None else gen
-                                      )[:, :, torch.from_numpy(steps).to(self.device)]
+        grid = self.forecaster.sample(values, mask, n_samples, None if seed is None else gen)
+        if steps[-1] - steps[0] + 1 == len(steps):  # a block of steps: a view, not a gather
+            return grid[:, :, int(steps[0]): int(steps[-1]) + 1]
+        return grid[:, :, torch.from_numpy(steps).to(self.device)]
 
     def check_samples(self, n_samples: Any, batch: int) -> int:
         n = check_count("n_samples", n_samples, minimum=2)

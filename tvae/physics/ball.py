@@ -247,9 +247,10 @@ class _Stages:
     allocating."""
 
     def __init__(self, n: int) -> None:
-        self.k = np.empty((4, 2, n, 3))  # (stage, velocity | acceleration, N, 3)
+        self.k = np.empty((3, 2, n, 3))  # stages 2-4: (stage, velocity | acceleration, N, 3)
+        self.doubled = np.empty((2, 2, n, 3))  # 2 k[0], 2 k[1]
         self.total = np.empty((2, n, 3))
-        self.term = np.empty((2, n, 3))
+        self.term = np.empty((n, 3))
         self.speed = _Speed(n)
 
 
@@ -281,18 +282,16 @@ def _rk4(
     v + h/6 (a1 + 2 a2 + 2 a3 + a4), v_i+1 = v + c_i h a_i, on both halves of the state at
     once: the simulation's bits depend on it (see the tests)."""
     step, half, sixth = lengths
-    k, term, total = stages.k, stages.term[1], stages.total
-    vel = start[1]
-    k[0] = start[1:]  # v1, a1
-    for i, c in ((1, half), (2, half), (3, step)):
-        np.multiply(k[i - 1, 1], c, out=term)
+    k, term, total = stages.k, stages.term, stages.total
+    vel, acc = start[1], start[2]
+    for i, c in enumerate((half, half, step)):
+        np.multiply(acc, c, out=term)
         np.add(vel, term, out=k[i, 0])
-        _acceleration(k[i, 0], rows, lift, k[i, 1], stages.speed)
-    np.multiply(k[1], 2, out=total)
-    np.add(k[0], total, out=total)
-    np.multiply(k[2], 2, out=stages.term)
-    np.add(total, stages.term, out=total)
-    np.add(total, k[3], out=total)
+        acc = _acceleration(k[i, 0], rows, lift, k[i, 1], stages.speed)
+    np.multiply(k[:2], 2, out=stages.doubled)
+    np.add(start[1:], stages.doubled[0], out=total)  # (v1, a1) + 2 (v2, a2)
+    np.add(total, stages.doubled[1], out=total)
+    np.add(total, k[2], out=total)
     np.multiply(total, sixth, out=total)
     return np.add(start[:2], total, out=np.empty_like(total) if out is None else out)
 
