@@ -195,7 +195,8 @@ def _integrate(
                 bounces[idx] += 1
                 contacts.append((j, idx, *contact))
     if stride == 1:
-        out = nodes[:n_steps, 0].transpose(1, 0, 2)
+        # a copy: a view would keep every node's velocity and acceleration alive with it
+        out = np.ascontiguousarray(nodes[:n_steps, 0].transpose(1, 0, 2))
     else:
         out = _hermite_grid(nodes, n_steps, stride, h)
         for j, idx, *contact in contacts:
