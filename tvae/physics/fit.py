@@ -46,7 +46,7 @@ def draw_coefficients(mean: np.ndarray, chol: np.ndarray, n_samples: int,
                       rng: np.random.Generator) -> np.ndarray:
     """(S, k+1, D) draws from a `polynomial_posterior`'s mean (k+1, D) and factor."""
     eps = rng.standard_normal((n_samples, *mean.shape))
-    return mean[None] + np.einsum("ij,sjd->sid", chol, eps)
+    return mean[None] + chol @ eps  # (k+1, k+1) @ (S, k+1, D)
 
 
 def _local_quadratics(t: np.ndarray, y: np.ndarray, width: int) -> tuple[np.ndarray, ...]:

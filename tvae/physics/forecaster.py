@@ -239,9 +239,8 @@ class PhysicsForecaster(nn.Module):
         for b in range(batch):
             s = starts[b]
             out[:, b, s:] = flown[:, b, : T - s]
-            if s > 0:  # before the state: the sampled polynomial itself
-                out[:, b, :s] = np.einsum("tk,skd->std", powers(grid_t[:s] - grid_t[s],
-                                                                self.degree), coef[:, b])
+            if s > 0:  # before the state, the sampled polynomial: (s, k+1) @ (S, k+1, 3)
+                out[:, b, :s] = powers(grid_t[:s] - grid_t[s], self.degree) @ coef[:, b]
         return out
 
 
