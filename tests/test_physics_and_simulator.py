@@ -155,13 +155,15 @@ def test_the_spin_free_simulation_is_unchanged_bit_for_bit():
 
 # Computed before the integrator's RK4 moved into reused buffers (c3aa89f): the rewrite does
 # the same arithmetic in the same order, so spin, friction and per-flight parameters keep their
-# bits too. Step by step the integrator is elementwise IEEE arithmetic only, the same on every
-# CPU, so a digest of the whole output pins every bit of it (a point pin misses most one-ulp
-# changes); the strided one interpolates by BLAS products, whose bits may differ between CPUs,
-# so points. Flight 2's step 138 lies in its bounce step (interpolated on both sides).
+# bits too. Step by step the integrator has no BLAS product (elementwise arithmetic, and a
+# two-term einsum at a bounce), so a digest of the whole output pins every bit of it (a point
+# pin misses most one-ulp changes); the strided one interpolates by BLAS products, whose last
+# bits may differ between CPUs, so points to 1e-12 m. Flight 2's contact lies between its
+# steps 138 and 139: the interpolant before it and the one after it.
 PER_FLIGHT_SEED_3_SHA256 = "58ec2c94e69d5ac5de791edc35f24a99b291e1c4b8255144530fc701e707bbdc"
 SPINNING_STRIDED_SEED_3 = {
     (2, 138): [-2.087491169262175, 2.8797051056257184, 0.004148183761073652],
+    (2, 139): [-2.0929838390858286, 2.891631742162244, 0.015293293247458928],
     (4, 100): [-1.1069181335833718, 1.3520147221239416, 0.5886265308443859],
 }
 
@@ -180,7 +182,7 @@ def test_spin_friction_and_per_flight_parameters_keep_their_bits():
     phys = BallPhysics(drag=0.12, bounce=(0.85, 0.9, 0.8), friction=0.25)
     strided = phys.integrate(pos, vel, 216, 1 / 180, 14, spin=spin)
     for (i, j), xyz in SPINNING_STRIDED_SEED_3.items():
-        np.testing.assert_array_equal(strided[i, j], xyz)
+        np.testing.assert_allclose(strided[i, j], xyz, rtol=0, atol=1e-12)
 
 
 def test_the_default_sim_config_is_the_papers_simulator(make_cfg):
@@ -409,6 +411,8 @@ def test_simulator_rejects_bad_ranges(kwargs, match):
 
 
 @pytest.mark.parametrize("stride", [1, 8])
-def test_integrating_no_flights_gives_no_positions(stride):
+def test_integrating_no_flights_or_no_steps_gives_no_positions(stride):
     out = BallPhysics().integrate(np.zeros((0, 3)), np.zeros((0, 3)), 20, 0.01, stride)
     assert out.shape == (0, 20, 3)
+    no_steps = BallPhysics().integrate(np.zeros((2, 3)), np.ones((2, 3)), 0, 0.01, stride)
+    assert no_steps.shape == (2, 0, 3)

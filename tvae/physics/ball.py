@@ -161,7 +161,7 @@ def _integrate(
     h = stride * float(dt) if dt_array.ndim == 0 else stride * dt_array[:, None]
     rows = _Rows.of(physics)
     lift = rows.lift(spin)
-    n_nodes = -(-(n_steps - 1) // stride) + 1
+    n_nodes = max(-(-(n_steps - 1) // stride) + 1, 1)  # the start, even for no steps
     nodes = np.empty((n_nodes, 3, n, 3))  # (node, position | velocity | acceleration, N, 3)
     nodes[0, 0], nodes[0, 1] = pos.reshape(-1, 3), vel.reshape(-1, 3)
     bounces = np.zeros(n, dtype=np.int64)
@@ -299,7 +299,8 @@ def _rk4(
 
 def _acceleration(vel: np.ndarray, rows: _Rows, lift: np.ndarray | None,
                   out: np.ndarray | None = None, speed: _Speed | None = None) -> np.ndarray:
-    """g - k_d ‖v‖ v + k_m ω × v at velocities (N, 3), in `out` (N, 3) when given.
+    """g - k_d ‖v‖ v + k_m ω × v at velocities (N, 3), in `out` (N, 3) when given (it must
+    not overlap `vel`: the Magnus term reads `vel` after `out` is written).
 
     ‖v‖² is summed as (x² + z²) + y²: numpy's einsum("ij,ij->i") order, in which the
     simulation was first written (bit for bit, see the tests), in three calls instead of its
@@ -330,7 +331,7 @@ def _quintic_basis(u: np.ndarray) -> np.ndarray:
                      -4 * u3 + 7 * u4 - 3 * u5, 0.5 * (u3 - 2 * u4 + u5)], axis=-1)
 
 
-def _hermite_states(start, end, length):
+def _hermite_coefficients(start, end, length):
     """The quintic Hermite coefficients (..., 6, 3) between states (position, velocity,
     acceleration: each (..., 3)) `length` seconds apart ((...) broadcastable to (..., 1)):
     (p0, L v0, L² a0, p1, L v1, L² a1), for `_quintic_basis` weights. Exact for motions of
@@ -342,8 +343,8 @@ def _hermite_states(start, end, length):
 
 def _hermite_grid(nodes, n_steps, stride, h):
     """Node states (nodes, position | velocity | acceleration, N, 3) every h (a float or
-    (N, 1)) → (N, n_steps, 3) positions every h / stride: `_hermite_states` of every step at
-    once, one product per step for all rows."""
+    (N, 1)) → (N, n_steps, 3) positions every h / stride: `_hermite_coefficients` of every
+    step at once, one product per step for all rows."""
     h = np.reshape(h, (-1, 1))
     scale = np.stack([np.ones_like(h), h, h**2])  # (3, N or 1, 1): p, L v, L² a
     segments, n = len(nodes) - 1, nodes.shape[2]
@@ -374,6 +375,7 @@ def _patch_contact(out, nodes, j, rows, contact, stride, h):
     # (R, n, 6): the weights at each point's place in its part of the step
     basis = _quintic_basis(np.where(before, s / np.maximum(f, 1e-12),
                                     (s - f) / np.maximum(1 - f, 1e-12)))
-    first = basis @ _hermite_states(nodes[j][:, rows], (cpos, v_in, a_in), f * h)
-    second = basis @ _hermite_states((cpos, v_out, a_out), nodes[j + 1][:, rows], (1 - f) * h)
+    first = basis @ _hermite_coefficients(nodes[j][:, rows], (cpos, v_in, a_in), f * h)
+    second = basis @ _hermite_coefficients((cpos, v_out, a_out), nodes[j + 1][:, rows],
+                                           (1 - f) * h)
     out[rows[:, None], i[None, :]] = np.where(before[..., None], first, second)
