@@ -62,15 +62,15 @@ class FlightData(Protocol):
         """Flight ids per split, for data whose flights have ids (saved with the run)."""
         ...
 
+    def load_summary(self) -> dict[str, Any] | None:
+        """What loading read, repaired and dropped (recorded data), else None."""
+        ...
+
 
 def flight_arrays(data: FlightData, split: str) -> list[tuple[np.ndarray, np.ndarray]]:
     """(times, positions) of each flight of a split ("train", "val", "test"): what the
     physics fit, the calibration, the anchor and the scoring take."""
     return [(f.times, f.positions) for f in getattr(data, f"{split}_flights")]
-
-    def load_summary(self) -> dict[str, Any] | None:
-        """What loading read, repaired and dropped (recorded data), else None."""
-        ...
 
 
 @dataclass(frozen=True)
