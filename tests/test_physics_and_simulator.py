@@ -113,6 +113,9 @@ def test_strided_integration_matches_step_by_step():
     np.testing.assert_allclose(phys.integrate(pos, vel, 120, 1 / 100, 8), ref_100, atol=5e-5)
     with pytest.raises(ValueError, match="stride"):
         phys.integrate(pos, vel, 10, 0.01, stride=0)
+    for steps in (-1, 2.5):
+        with pytest.raises(ValueError, match="n_steps must be an integer >= 0"):
+            phys.integrate(pos, vel, steps, 0.01)
 
 
 # Computed with the spin-free code before spin and domain randomisation were added: the paper's

@@ -149,6 +149,9 @@ def _integrate(
         raise ValueError(f"pos0 and vel0 must both be (..., 3), got {pos.shape}, {vel.shape}")
     if int(stride) != stride or stride < 1:
         raise ValueError(f"stride must be a positive integer, got {stride}")
+    if int(n_steps) != n_steps or n_steps < 0:
+        raise ValueError(f"n_steps must be an integer >= 0, got {n_steps}")
+    n_steps = int(n_steps)
     batch = pos.shape[:-1]
     n = int(np.prod(batch))
     spin = None
