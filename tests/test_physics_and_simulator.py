@@ -118,6 +118,20 @@ def test_strided_integration_matches_step_by_step():
             phys.integrate(pos, vel, steps, 0.01)
 
 
+def test_bounces_before_the_start_count_against_max_bounces():
+    phys = BallPhysics(max_bounces=1)
+    pos, vel = np.array([[0.0, 0.0, 0.3]] * 2), np.array([[0.0, 2.0, 0.0]] * 2)
+    for stride in (1, 8):
+        flights = phys.integrate(pos, vel, 40, 0.01, stride, bounced=np.array([0, 1]))
+        assert flights[0, :, 2].min() > -0.01  # bounced on the table
+        assert flights[1, -1, 2] < -0.3  # its one bounce was used: it falls through
+        alone = phys.integrate(pos[:1], vel[:1], 40, 0.01, stride)[0]
+        np.testing.assert_allclose(flights[0], alone, rtol=0, atol=1e-12)  # BLAS bits (stride)
+    for bad in (np.array([0.5, 1.0]), np.array([0, 1, 1]), np.array([-1, 0]), [[0, 1]] * 2):
+        with pytest.raises(ValueError, match="bounced must be counts >= 0"):
+            phys.integrate(pos, vel, 10, 0.01, bounced=bad)
+
+
 # Computed with the spin-free code before spin and domain randomisation were added: the paper's
 # simulation must stay what it was, bit for bit. STRIDED_SEED_0: the physics baseline's strided
 # integration since its interpolant became quintic Hermite (closer to step by step than the

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -128,8 +129,20 @@ class _Rows:
             radius=np.array([p.radius for p in physics], dtype=np.float64),
         )
 
+    @staticmethod
+    @functools.lru_cache(maxsize=16)
+    def shared(physics: BallPhysics) -> _Rows:
+        """Rows that all share `physics`, made once (read-only): a predictor integrates with
+        the same model call after call."""
+        rows = _Rows.of([physics])
+        for f in dataclasses.fields(rows):
+            getattr(rows, f.name).flags.writeable = False
+        return rows
+
     def take(self, rows: np.ndarray) -> _Rows:
-        return _Rows(*(_take(getattr(self, f.name), rows) for f in dataclasses.fields(self)))
+        if len(self.drag) == 1:  # shared by all rows
+            return self
+        return _Rows(*(getattr(self, f.name)[rows] for f in dataclasses.fields(self)))
 
     def lift(self, spin: np.ndarray | None) -> np.ndarray | None:
         """k_m ω per row, or None when nothing spins (the Magnus terms are then skipped)."""
@@ -153,7 +166,7 @@ def _integrate(
         raise ValueError(f"n_steps must be an integer >= 0, got {n_steps}")
     n_steps = int(n_steps)
     batch = pos.shape[:-1]
-    n = int(np.prod(batch))
+    n = math.prod(batch)
     spin = None
     if spin0 is not None:
         spin = np.array(np.broadcast_to(spin0, (*batch, 3)), dtype=np.float64).reshape(-1, 3)
@@ -162,26 +175,24 @@ def _integrate(
         raise ValueError(f"dt must be finite and > 0, a number or one per flight, got {dt}")
     # step length: a float when shared (array arithmetic on a per-row column costs ~3x)
     h = stride * float(dt) if dt_array.ndim == 0 else stride * dt_array[:, None]
-    rows = _Rows.of(physics)
-    lift = rows.lift(spin)
+    rows = _Rows.shared(physics[0]) if len(physics) == 1 else _Rows.of(physics)
+    field = _Field(rows, n, rows.lift(spin))
     n_nodes = max(-(-(n_steps - 1) // stride) + 1, 1)  # the start, even for no steps
     nodes = np.empty((n_nodes, 3, n, 3))  # (node, position | velocity | acceleration, N, 3)
     nodes[0, 0], nodes[0, 1] = pos.reshape(-1, 3), vel.reshape(-1, 3)
-    bounces = np.zeros(n, dtype=np.int64)
-    if bounced is not None:
-        bounces += np.broadcast_to(bounced, batch).reshape(-1)
+    bounces = _bounce_counts(bounced, batch)
     lowest_table = float(rows.table_z.max())  # below it some row may have reached its table
     # secant steps placing a contact: two suffice step by step (and keep the simulation what
     # it always was, bit for bit); a strided step needs four for ~1e-6 m
     refinements = 2 if stride == 1 else 4
-    stages, lengths = _Stages(n), _lengths(h)
+    stages = _Stages(n).set_length(h)
     contacts = []  # (node, rows, contact fraction, contact position, v and a before, after)
     for j in range(n_nodes):
         node = nodes[j]
-        _acceleration(node[1], rows, lift, node[2], stages.speed)
+        field(node[1], node[2])
         if j == n_nodes - 1:
             break
-        new = _rk4(node, lengths, rows, lift, stages, out=nodes[j + 1, :2])
+        new = _rk4(node, field, stages, out=nodes[j + 1, :2])
         if n and new[0, :, 2].min() < lowest_table:
             hit = (new[0, :, 2] < rows.table_z) & (new[1, :, 2] < 0)
             hit &= bounces < rows.max_bounces
@@ -189,12 +200,11 @@ def _integrate(
                 idx = np.flatnonzero(hit)
                 new[:, idx], spin_out, contact = _bounce_step(
                     node[:, idx], new[0, idx, 2], None if spin is None else spin[idx],
-                    _take(h, idx), rows.take(idx), None if lift is None else lift[idx],
-                    refinements)
+                    _take(h, idx), rows.take(idx), refinements)
                 if spin_out is not None:
                     spin = np.zeros((n, 3)) if spin is None else spin
                     spin[idx] = spin_out
-                    lift = rows.lift(spin)
+                    field = _Field(rows, n, rows.lift(spin))
                 bounces[idx] += 1
                 contacts.append((j, idx, *contact))
     if stride == 1:
@@ -207,6 +217,23 @@ def _integrate(
     return out.reshape(*batch, n_steps, 3)
 
 
+def _bounce_counts(bounced: np.ndarray | None, batch: tuple[int, ...]) -> np.ndarray:
+    """`bounced` (broadcastable to the batch shape; None: none) → (N,) int64, checked."""
+    counts = np.zeros(math.prod(batch), dtype=np.int64)
+    if bounced is None:
+        return counts
+    bounced = np.asarray(bounced)
+    try:
+        fits = np.broadcast_shapes(bounced.shape, batch) == batch
+    except ValueError:
+        fits = False
+    if not fits or bounced.dtype.kind not in "iu" or (bounced < 0).any():
+        raise ValueError(f"bounced must be counts >= 0 (integers) broadcastable to the batch "
+                         f"shape {batch}, got {bounced.dtype} of shape {bounced.shape}")
+    counts.reshape(batch)[...] = bounced
+    return counts
+
+
 def _take(values: np.ndarray | float, rows: np.ndarray) -> np.ndarray | float:
     """`values[rows]` of a per-row array; shared values (a float, leading dimension 1) as
     they are."""
@@ -215,7 +242,7 @@ def _take(values: np.ndarray | float, rows: np.ndarray) -> np.ndarray | float:
 
 def _bounce_step(
     start: np.ndarray, free_z: np.ndarray, spin: np.ndarray | None, h: np.ndarray | float,
-    rows: _Rows, lift: np.ndarray | None, refinements: int,
+    rows: _Rows, refinements: int,
 ) -> tuple[np.ndarray, np.ndarray | None, tuple[np.ndarray, ...]]:
     """A step of length h (a float or (R, 1)) in which the ball reaches the table: fly to the
     contact (found by linear interpolation of z between the step's start and `free_z`, its
@@ -225,137 +252,150 @@ def _bounce_step(
     Returns the end position and velocity (2, R, 3), the spin after the bounce and the
     contact: (fraction of h, position, velocity and acceleration before the bounce, and
     after it)."""
-    stages = _Stages(start.shape[1])
+    n = start.shape[1]
+    field, stages = _Field(rows, n, rows.lift(spin)), _Stages(n)
     z0 = start[0, :, 2] - rows.table_z
     frac = z0 / (z0 - (free_z - rows.table_z))
     for _ in range(refinements):  # secant steps between the step start and the estimate
-        z_f = _rk4(start, _lengths(frac[:, None] * h), rows, lift, stages)[0, :, 2] - \
-            rows.table_z
-        frac = np.clip(frac * z0 / np.where(z0 != z_f, z0 - z_f, 1.0), 0.0, 1.0)
+        stages.set_length(frac[:, None] * h)
+        z_f = _rk4(start, field, stages)[0, :, 2] - rows.table_z
+        frac = np.minimum(np.maximum(frac * z0 / np.where(z0 != z_f, z0 - z_f, 1.0), 0.0), 1.0)
     hc = frac[:, None] * h
-    cpos, v_in = _rk4(start, _lengths(hc), rows, lift, stages)
+    cpos, v_in = _rk4(start, field, stages.set_length(hc))
     cpos[:, 2] = rows.table_z
     after = np.empty_like(start)  # the state just after the bounce: (3, R, 3)
     after[0] = cpos
     after[1], spin_out = rebound(v_in, spin, rows.bounce, rows.friction, rows.radius)
-    lift_out = rows.lift(spin_out)
-    _acceleration(after[1], rows, lift_out, after[2], stages.speed)
-    end = _rk4(after, _lengths(h - hc), rows, lift_out, stages)
-    contact = (frac, cpos, v_in, _acceleration(v_in, rows, lift), after[1], after[2])
+    field_out = field if spin_out is None else _Field(rows, n, rows.lift(spin_out))
+    field_out(after[1], after[2])
+    end = _rk4(after, field_out, stages.set_length(h - hc))
+    contact = (frac, cpos, v_in, field(v_in), after[1], after[2])
     return end, spin_out, contact
 
 
+class _Field:
+    """The acceleration g - k_d ‖v‖ v + k_m ω × v of N rows (`lift`: k_m ω per row, None
+    when nothing spins), with its scratch arrays. On arrays this small numpy's cost is per
+    call, and a call that broadcasts costs about twice one on operands of one shape, so the
+    parameters are broadcast to full arrays once."""
+
+    def __init__(self, rows: _Rows, n: int, lift: np.ndarray | None) -> None:
+        self.lift = lift
+        self.drag, self.g = np.empty((n, 1)), np.empty((n, 3))
+        self.drag[...], self.g[...] = rows.drag, rows.g
+        self.squares = np.empty((n, 3))
+        self.x2, self.y2, self.z2 = self.squares.T
+        self.speed = np.empty((n, 1))  # (N, 1)
+        self.speed_flat = self.speed[:, 0]  # (N,), the same memory
+
+    def __call__(self, vel: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """At velocities (N, 3), in `out` (N, 3) when given (it must not overlap `vel`: the
+        Magnus term reads `vel` after `out` is written).
+
+        ‖v‖² is summed as (x² + z²) + y²: numpy's einsum("ij,ij->i") order, in which the
+        simulation was first written (bit for bit, see the tests), in three calls instead of
+        its slower one."""
+        out = np.empty_like(vel) if out is None else out
+        speed, flat = self.speed, self.speed_flat
+        np.multiply(vel, vel, self.squares)
+        np.add(self.x2, self.z2, flat)
+        np.add(flat, self.y2, flat)
+        np.sqrt(speed, speed)
+        np.multiply(self.drag, speed, speed)
+        np.multiply(speed, vel, out)
+        np.subtract(self.g, out, out)
+        lift = self.lift
+        if lift is not None:  # Magnus: k_m ω × v
+            out += np.stack([lift[:, 1] * vel[:, 2] - lift[:, 2] * vel[:, 1],
+                             lift[:, 2] * vel[:, 0] - lift[:, 0] * vel[:, 2],
+                             lift[:, 0] * vel[:, 1] - lift[:, 1] * vel[:, 0]], axis=1)
+        return out
+
+
 class _Stages:
-    """Scratch arrays for RK4 steps of N rows, reused step after step: on arrays this small
-    numpy's cost is per call, not per element, so the loop writes into them instead of
-    allocating."""
+    """Scratch arrays for RK4 steps of N rows, reused step after step, and the step's
+    lengths h, h / 2 and h / 6 as full arrays (see `_Field` for why), with their views made
+    once."""
 
     def __init__(self, n: int) -> None:
         self.k = np.empty((3, 2, n, 3))  # stages 2-4: (stage, velocity | acceleration, N, 3)
+        self.k_first, self.k_last = self.k[:2], self.k[2]
         self.doubled = np.empty((2, 2, n, 3))  # 2 k[0], 2 k[1]
         self.total = np.empty((2, n, 3))
         self.term = np.empty((n, 3))
-        self.speed = _Speed(n)
+        self.step, self.half = np.empty((n, 3)), np.empty((n, 3))
+        self.sixth = np.empty((2, n, 3))
+        # per stage: the length to its point, where its velocity and acceleration go
+        self.plan = tuple((length, self.k[i, 0], self.k[i, 1])
+                          for i, length in enumerate((self.half, self.half, self.step)))
+
+    def set_length(self, h: np.ndarray | float) -> _Stages:
+        """The step length: a float, or (N, 1) per row."""
+        self.step[...] = h
+        np.multiply(self.step, 0.5, self.half)
+        np.divide(self.step, 6, self.sixth[0])
+        self.sixth[1] = self.sixth[0]
+        return self
 
 
-class _Speed:
-    """Scratch for ‖v‖ of N velocities, with its views made once."""
-
-    def __init__(self, n: int) -> None:
-        self.squares = np.empty((n, 3))
-        self.x2, self.y2, self.z2 = self.squares.T
-        self.column = np.empty((n, 1))  # (N, 1)
-        self.flat = self.column[:, 0]  # (N,), the same memory
-
-
-def _lengths(h: np.ndarray | float) -> tuple:
-    """A step length h (a float or (N, 1)) with the h / 2 and h / 6 of its RK4 step."""
-    return h, 0.5 * h, h / 6
-
-
-def _rk4(
-    start: np.ndarray, lengths: tuple, rows: _Rows, lift: np.ndarray | None, stages: _Stages,
-    out: np.ndarray | None = None,
-) -> np.ndarray:
+def _rk4(start: np.ndarray, field: _Field, stages: _Stages,
+         out: np.ndarray | None = None) -> np.ndarray:
     """One classical Runge-Kutta step of (ẋ, v̇) = (v, a(v)) from `start` (3, N, 3):
-    position, velocity and acceleration; `lengths` from `_lengths`. The spin is constant in
-    flight, so k_m ω (`lift`) is too. Returns the end position and velocity (2, N, 3), in
-    `out` when given.
+    position, velocity and acceleration; the step's length is the one set on `stages`. The
+    spin is constant in flight, so `field` is too. Returns the end position and velocity
+    (2, N, 3), in `out` when given.
 
     The arithmetic, in this order, is that of x + h/6 (v1 + 2 v2 + 2 v3 + v4) and
     v + h/6 (a1 + 2 a2 + 2 a3 + a4), v_i+1 = v + c_i h a_i, on both halves of the state at
     once: the simulation's bits depend on it (see the tests)."""
-    step, half, sixth = lengths
-    k, term, total = stages.k, stages.term, stages.total
-    vel, acc = start[1], start[2]
-    for i, c in enumerate((half, half, step)):
-        np.multiply(acc, c, out=term)
-        np.add(vel, term, out=k[i, 0])
-        acc = _acceleration(k[i, 0], rows, lift, k[i, 1], stages.speed)
-    np.multiply(k[:2], 2, out=stages.doubled)
-    np.add(start[1:], stages.doubled[0], out=total)  # (v1, a1) + 2 (v2, a2)
-    np.add(total, stages.doubled[1], out=total)
-    np.add(total, k[2], out=total)
-    np.multiply(total, sixth, out=total)
-    return np.add(start[:2], total, out=np.empty_like(total) if out is None else out)
-
-
-def _acceleration(vel: np.ndarray, rows: _Rows, lift: np.ndarray | None,
-                  out: np.ndarray | None = None, speed: _Speed | None = None) -> np.ndarray:
-    """g - k_d ‖v‖ v + k_m ω × v at velocities (N, 3), in `out` (N, 3) when given (it must
-    not overlap `vel`: the Magnus term reads `vel` after `out` is written).
-
-    ‖v‖² is summed as (x² + z²) + y²: numpy's einsum("ij,ij->i") order, in which the
-    simulation was first written (bit for bit, see the tests), in three calls instead of its
-    slower one."""
-    out = np.empty_like(vel) if out is None else out
-    s = _Speed(len(vel)) if speed is None else speed
-    np.multiply(vel, vel, out=s.squares)
-    np.add(s.x2, s.z2, out=s.flat)
-    np.add(s.flat, s.y2, out=s.flat)
-    np.sqrt(s.column, out=s.column)
-    np.multiply(rows.drag, s.column, out=s.column)
-    np.multiply(s.column, vel, out=out)
-    np.subtract(rows.g, out, out=out)
-    if lift is not None:  # Magnus: k_m ω × v
-        out += np.stack([lift[:, 1] * vel[:, 2] - lift[:, 2] * vel[:, 1],
-                         lift[:, 2] * vel[:, 0] - lift[:, 0] * vel[:, 2],
-                         lift[:, 0] * vel[:, 1] - lift[:, 1] * vel[:, 0]], axis=1)
-    return out
+    vel, acc, term = start[1], start[2], stages.term
+    for length, k_vel, k_acc in stages.plan:
+        np.multiply(acc, length, term)
+        np.add(vel, term, k_vel)
+        acc = field(k_vel, k_acc)
+    doubled, total = stages.doubled, stages.total
+    np.add(stages.k_first, stages.k_first, doubled)  # 2 (v2, a2), 2 (v3, a3), exactly
+    np.add(start[1:], doubled[0], total)  # (v1, a1) + 2 (v2, a2)
+    np.add(total, doubled[1], total)
+    np.add(total, stages.k_last, total)
+    np.multiply(total, stages.sixth, total)
+    return np.add(start[:2], total, np.empty_like(total) if out is None else out)
 
 
 def _quintic_basis(u: np.ndarray) -> np.ndarray:
-    """Quintic Hermite weights (..., 6) at u ∈ [0, 1] of (p0, L v0, L² a0, p1, L v1, L² a1)."""
+    """Quintic Hermite weights (..., 6) at u ∈ [0, 1] of (p0, L v0, L² a0, p1, L v1, L² a1):
+    the states at the ends of an interval of L seconds (position, velocity, acceleration),
+    scaled by `_end_scales`. Exact for motions of degree ≤ 5 in time, so the strided
+    integrator's error between its nodes is O(h⁶)."""
     u2 = u * u
     u3 = u2 * u
     u4, u5 = u3 * u, u3 * u2
-    return np.stack([1 - 10 * u3 + 15 * u4 - 6 * u5, u - 6 * u3 + 8 * u4 - 3 * u5,
-                     0.5 * (u2 - 3 * u3 + 3 * u4 - u5), 10 * u3 - 15 * u4 + 6 * u5,
-                     -4 * u3 + 7 * u4 - 3 * u5, 0.5 * (u3 - 2 * u4 + u5)], axis=-1)
+    u3_10, u4_15, u5_6, u5_3 = 10 * u3, 15 * u4, 6 * u5, 3 * u5  # shared by two weights
+    return np.stack([1 - u3_10 + u4_15 - u5_6, u - 6 * u3 + 8 * u4 - u5_3,
+                     0.5 * (u2 - 3 * u3 + 3 * u4 - u5), u3_10 - u4_15 + u5_6,
+                     -4 * u3 + 7 * u4 - u5_3, 0.5 * (u3 - 2 * u4 + u5)], axis=-1)
 
 
-def _hermite_coefficients(start, end, length):
-    """The quintic Hermite coefficients (..., 6, 3) between states (position, velocity,
-    acceleration: each (..., 3)) `length` seconds apart ((...) broadcastable to (..., 1)):
-    (p0, L v0, L² a0, p1, L v1, L² a1), for `_quintic_basis` weights. Exact for motions of
-    degree ≤ 5 in time, so the strided integrator's error between its nodes is O(h⁶)."""
-    (p0, v0, a0), (p1, v1, a1) = start, end
-    return np.stack([p0, length * v0, length**2 * a0, p1, length * v1, length**2 * a1],
-                    axis=-2)
+def _end_scales(length: np.ndarray, axis: int) -> np.ndarray:
+    """(1, L, L²) of interval lengths L, stacked on a new `axis`: a state's (position,
+    velocity, acceleration) times them is what `_quintic_basis` weighs."""
+    return np.stack([np.ones_like(length), length, length**2], axis=axis)
 
 
 def _hermite_grid(nodes, n_steps, stride, h):
     """Node states (nodes, position | velocity | acceleration, N, 3) every h (a float or
-    (N, 1)) → (N, n_steps, 3) positions every h / stride: `_hermite_coefficients` of every
-    step at once, one product per step for all rows."""
-    h = np.reshape(h, (-1, 1))
-    scale = np.stack([np.ones_like(h), h, h**2])  # (3, N or 1, 1): p, L v, L² a
+    (N, 1)) → (N, n_steps, 3) positions every h / stride: the quintic Hermite interpolant of
+    every step at once, one product per step for all rows."""
+    scale = _end_scales(np.reshape(h, (-1, 1)), axis=0)  # (3, N or 1, 1)
     segments, n = len(nodes) - 1, nodes.shape[2]
     x = np.empty((segments, 6, n, 3))
     np.multiply(nodes[:-1], scale, out=x[:, :3])
     np.multiply(nodes[1:], scale, out=x[:, 3:])
-    steps = _step_basis(stride) @ x.reshape(segments, 6, n * 3)  # (segments, stride, N·3)
-    out = np.concatenate([steps.reshape(segments * stride, n, 3), nodes[-1:, 0]])
+    out = np.empty((segments * stride + 1, n, 3))
+    # (stride, 6) @ (segments, 6, N·3) → (segments, stride, N·3), then the last node
+    np.matmul(_step_basis(stride), x.reshape(segments, 6, n * 3),
+              out=out[:-1].reshape(segments, stride, n * 3))
+    out[-1] = nodes[-1, 0]
     return out[:n_steps].transpose(1, 0, 2)
 
 
@@ -372,13 +412,21 @@ def _patch_contact(out, nodes, j, rows, contact, stride, h):
     (R, 1)), on each side of their bounce."""
     frac, cpos, v_in, a_in, v_out, a_out = contact
     i = np.arange(j * stride, min((j + 1) * stride, out.shape[1]))
-    s = ((i - j * stride) / stride)[None, :]  # (1, n) position in the step
+    s = (i - j * stride) / stride  # (n,) position in the step
     f = frac[:, None]  # (R, 1)
-    before = s < f
-    # (R, n, 6): the weights at each point's place in its part of the step
+    before = s < f  # (R, n)
+    # the weights at each point's place in its part of the step: (R, n, 6)
     basis = _quintic_basis(np.where(before, s / np.maximum(f, 1e-12),
                                     (s - f) / np.maximum(1 - f, 1e-12)))
-    first = basis @ _hermite_coefficients(nodes[j][:, rows], (cpos, v_in, a_in), f * h)
-    second = basis @ _hermite_coefficients((cpos, v_out, a_out), nodes[j + 1][:, rows],
-                                           (1 - f) * h)
-    out[rows[:, None], i[None, :]] = np.where(before[..., None], first, second)
+    # the states at the ends of both parts, as the nodes hold them: (part, start | end,
+    # p | v | a, R, 3); their coefficients in the order `_quintic_basis` weighs them
+    r = len(rows)
+    ends = np.empty((2, 2, 3, r, 3))
+    ends[0, 0], ends[1, 1] = nodes[j][:, rows], nodes[j + 1][:, rows]
+    ends[0, 1, 0], ends[0, 1, 1], ends[0, 1, 2] = cpos, v_in, a_in
+    ends[1, 0, 0], ends[1, 0, 1], ends[1, 0, 2] = cpos, v_out, a_out
+    scale = _end_scales(np.stack([f * h, (1 - f) * h]), axis=1)[:, None]  # (part, 1, 3, R, 1)
+    coef = np.empty((2, r, 6, 3))  # (part, R, 6, 3)
+    np.multiply(ends, scale, out=coef.reshape(2, r, 2, 3, 3).transpose(0, 2, 3, 1, 4))
+    points = basis @ coef  # (R, n, 6) @ (part, R, 6, 3) → (part, R, n, 3)
+    out[rows[:, None], i] = np.where(before[..., None], points[0], points[1])
