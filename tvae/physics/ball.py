@@ -171,7 +171,9 @@ def _integrate(
     if spin0 is not None:
         spin = np.array(np.broadcast_to(spin0, (*batch, 3)), dtype=np.float64).reshape(-1, 3)
     dt_array = np.asarray(dt, dtype=np.float64)
-    if dt_array.shape not in ((), (n,)) or not (np.isfinite(dt_array) & (dt_array > 0)).all():
+    if dt_array.shape not in ((), (n,)) or not (
+            0 < float(dt_array) < math.inf if dt_array.ndim == 0 else
+            (np.isfinite(dt_array) & (dt_array > 0)).all()):
         raise ValueError(f"dt must be finite and > 0, a number or one per flight, got {dt}")
     # step length: a float when shared (array arithmetic on a per-row column costs ~3x)
     h = stride * float(dt) if dt_array.ndim == 0 else stride * dt_array[:, None]
@@ -181,6 +183,7 @@ def _integrate(
     nodes = np.empty((n_nodes, 3, n, 3))  # (node, position | velocity | acceleration, N, 3)
     nodes[0, 0], nodes[0, 1] = pos.reshape(-1, 3), vel.reshape(-1, 3)
     bounces = _bounce_counts(bounced, batch)
+    may_bounce = bounces < rows.max_bounces  # (N,) rows with a bounce left
     lowest_table = float(rows.table_z.max())  # below it some row may have reached its table
     # secant steps placing a contact: two suffice step by step (and keep the simulation what
     # it always was, bit for bit); a strided step needs four for ~1e-6 m
@@ -193,9 +196,8 @@ def _integrate(
         if j == n_nodes - 1:
             break
         new = _rk4(node, field, stages, out=nodes[j + 1, :2])
-        if n and new[0, :, 2].min() < lowest_table:
-            hit = (new[0, :, 2] < rows.table_z) & (new[1, :, 2] < 0)
-            hit &= bounces < rows.max_bounces
+        if may_bounce.any() and new[0, :, 2].min() < lowest_table:
+            hit = (new[0, :, 2] < rows.table_z) & (new[1, :, 2] < 0) & may_bounce
             if hit.any():
                 idx = np.flatnonzero(hit)
                 new[:, idx], spin_out, contact = _bounce_step(
@@ -206,6 +208,7 @@ def _integrate(
                     spin[idx] = spin_out
                     field = _Field(rows, n, rows.lift(spin))
                 bounces[idx] += 1
+                may_bounce = bounces < rows.max_bounces
                 contacts.append((j, idx, *contact))
     if stride == 1:
         # a copy: a view would keep every node's velocity and acceleration alive with it
@@ -219,19 +222,20 @@ def _integrate(
 
 def _bounce_counts(bounced: np.ndarray | None, batch: tuple[int, ...]) -> np.ndarray:
     """`bounced` (broadcastable to the batch shape; None: none) → (N,) int64, checked."""
-    counts = np.zeros(math.prod(batch), dtype=np.int64)
+    counts = np.zeros(batch, dtype=np.int64)
     if bounced is None:
-        return counts
+        return counts.reshape(-1)
     bounced = np.asarray(bounced)
-    try:
-        fits = np.broadcast_shapes(bounced.shape, batch) == batch
-    except ValueError:
-        fits = False
-    if not fits or bounced.dtype.kind not in "iu" or (bounced < 0).any():
+    fits = bounced.dtype.kind in "iu" and not (bounced < 0).any()
+    if fits:
+        try:
+            counts[...] = bounced  # raises unless bounced broadcasts to the batch shape
+        except ValueError:
+            fits = False
+    if not fits:
         raise ValueError(f"bounced must be counts >= 0 (integers) broadcastable to the batch "
                          f"shape {batch}, got {bounced.dtype} of shape {bounced.shape}")
-    counts.reshape(batch)[...] = bounced
-    return counts
+    return counts.reshape(-1)
 
 
 def _take(values: np.ndarray | float, rows: np.ndarray) -> np.ndarray | float:
@@ -376,17 +380,20 @@ def _quintic_basis(u: np.ndarray) -> np.ndarray:
                      -4 * u3 + 7 * u4 - u5_3, 0.5 * (u3 - 2 * u4 + u5)], axis=-1)
 
 
-def _end_scales(length: np.ndarray, axis: int) -> np.ndarray:
-    """(1, L, L²) of interval lengths L, stacked on a new `axis`: a state's (position,
-    velocity, acceleration) times them is what `_quintic_basis` weighs."""
-    return np.stack([np.ones_like(length), length, length**2], axis=axis)
+def _end_scales(length: np.ndarray) -> np.ndarray:
+    """(3, ...): 1, L and L² of interval lengths L (...): a state's (position, velocity,
+    acceleration) times them is what `_quintic_basis` weighs."""
+    scales = np.empty((3, *length.shape))
+    scales[0], scales[1] = 1.0, length
+    np.multiply(length, length, scales[2])
+    return scales
 
 
 def _hermite_grid(nodes, n_steps, stride, h):
     """Node states (nodes, position | velocity | acceleration, N, 3) every h (a float or
     (N, 1)) → (N, n_steps, 3) positions every h / stride: the quintic Hermite interpolant of
     every step at once, one product per step for all rows."""
-    scale = _end_scales(np.reshape(h, (-1, 1)), axis=0)  # (3, N or 1, 1)
+    scale = _end_scales(np.reshape(h, (-1, 1)))  # (3, N or 1, 1)
     segments, n = len(nodes) - 1, nodes.shape[2]
     x = np.empty((segments, 6, n, 3))
     np.multiply(nodes[:-1], scale, out=x[:, :3])
@@ -425,7 +432,10 @@ def _patch_contact(out, nodes, j, rows, contact, stride, h):
     ends[0, 0], ends[1, 1] = nodes[j][:, rows], nodes[j + 1][:, rows]
     ends[0, 1, 0], ends[0, 1, 1], ends[0, 1, 2] = cpos, v_in, a_in
     ends[1, 0, 0], ends[1, 0, 1], ends[1, 0, 2] = cpos, v_out, a_out
-    scale = _end_scales(np.stack([f * h, (1 - f) * h]), axis=1)[:, None]  # (part, 1, 3, R, 1)
+    length = np.empty((2, r, 1))  # (part, R, 1)
+    np.multiply(f, h, length[0])
+    np.multiply(1 - f, h, length[1])
+    scale = _end_scales(length).transpose(1, 0, 2, 3)[:, None]  # (part, 1, 3, R, 1)
     coef = np.empty((2, r, 6, 3))  # (part, R, 6, 3)
     np.multiply(ends, scale, out=coef.reshape(2, r, 2, 3, 3).transpose(0, 2, 3, 1, 4))
     points = basis @ coef  # (R, n, 6) @ (part, R, 6, 3) → (part, R, n, 3)

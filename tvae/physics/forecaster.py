@@ -114,6 +114,9 @@ class PhysicsForecaster(nn.Module):
         self.prior_var, self.noise_std = config.prior_var, config.noise_std
         self.stride = config.integration_stride or max(1, round(INTEGRATION_STEP / self.dt))
         self.window, self.state_at = config.window, config.state_at
+        # unseeded draws continue one stream, seeded once from the OS (seeding costs ~40 µs,
+        # ~1 % of a prediction; numpy's generators lock, so threads may share it)
+        self._rng = np.random.default_rng()
 
     def fit(self, flights: Sequence[tuple[np.ndarray, np.ndarray]]) -> PhysicsForecaster:
         """A forecaster with drag, bounce factors and table height estimated from `flights`
@@ -179,14 +182,13 @@ class PhysicsForecaster(nn.Module):
         trajectory's posterior draws start from the same seed (see `Forecaster.sample`)."""
         seed = None if generator is None else int(torch.randint(
             2**62, (1,), generator=generator, device=generator.device))
-        shared = np.random.default_rng(seed)
         fit = self._posteriors(values, mask)
         coefs = []
         for mean, chol in zip(fit.mean, fit.chol, strict=True):
-            rng = shared if seed is None else np.random.default_rng(seed)
+            rng = self._rng if seed is None else np.random.default_rng(seed)
             coefs.append(draw_coefficients(mean, chol, n_samples, rng))  # (S, k+1, 3)
-        out = self._fly(np.stack(coefs, axis=1), fit)  # (S, B, k+1, 3) → (S, B, T, 3)
-        return torch.from_numpy(out).to(device=values.device, dtype=torch.float32)
+        out = self._fly(np.stack(coefs, axis=1), fit, np.float32)  # (S, B, k+1, 3) → (S, B, T, 3)
+        return torch.from_numpy(out).to(values.device)
 
     def mean_path(self, values: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
         """(B, T, 3) + (B, T) → (B, T, 3) float64 data units: the trajectory of the posterior
@@ -224,18 +226,20 @@ class PhysicsForecaster(nn.Module):
                 idx = np.delete(idx, worst)
             means.append(mean)
             chols.append(chol)
-        return _Posteriors(np.stack(means), np.stack(chols), starts, bounced, T)
+        return _Posteriors(np.array(means), np.array(chols), starts, bounced, T)
 
-    def _fly(self, coef: np.ndarray, fit: _Posteriors) -> np.ndarray:
-        """Polynomial coefficients (S, B, k+1, 3) of states at the fit's starts → (S, B, T, 3):
-        the ball model from each start on, the polynomial itself before it."""
+    def _fly(self, coef: np.ndarray, fit: _Posteriors,
+             dtype: type[np.floating] = np.float64) -> np.ndarray:
+        """Polynomial coefficients (S, B, k+1, 3) of states at the fit's starts → (S, B, T, 3)
+        in `dtype` (rounded from float64 as it is copied in): the ball model from each start
+        on, the polynomial itself before it."""
         n_samples, batch = coef.shape[:2]
         T, starts = fit.n_steps, fit.starts
         grid_t = np.arange(T) * self.dt
         span = T - int(starts.min())
         flown = self.physics.integrate(coef[:, :, 0], coef[:, :, 1], span, self.dt,
                                        self.stride, fit.bounced)  # (S, B, span, 3)
-        out = np.empty((n_samples, batch, T, 3))
+        out = np.empty((n_samples, batch, T, 3), dtype)
         for b in range(batch):
             s = starts[b]
             out[:, b, s:] = flown[:, b, : T - s]
