@@ -131,8 +131,8 @@ class Predictor:
         computed with it (the rest of the path must be that sampler's too)."""
         steps = np.concatenate([np.concatenate([q.step, q.step[q.frac > 0] + 1])
                                 for q in queries])
-        values = np.stack([q.values for q in queries])  # (B, T, D)
-        mask = np.stack([q.mask for q in queries])  # (B, T)
+        values = np.array([q.values for q in queries])  # (B, T, D)
+        mask = np.array([q.mask for q in queries])  # (B, T)
         span = (min(q.span[0] for q in queries), max(q.span[1] for q in queries))
         if not (steps[1:] > steps[:-1]).all():
             steps = np.unique(steps)  # (R,) sorted distinct

@@ -162,10 +162,10 @@ def _all_finite(x: np.ndarray) -> bool:
 
 def as_float_array(value: Any, name: str, where: str = "") -> np.ndarray:
     arr = np.asarray(value)
-    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+    if arr.dtype.kind not in "biuf":  # bool, integers, floats
+        if arr.dtype.kind == "c":
+            raise TypeError(f"{where}{name} must be real, got complex values")
         raise TypeError(f"{where}{name} must be numeric, got dtype {arr.dtype}")
-    if np.iscomplexobj(arr):
-        raise TypeError(f"{where}{name} must be real, got complex values")
     return arr.astype(np.float64, copy=False)
 
 
