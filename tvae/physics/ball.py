@@ -184,6 +184,7 @@ def _integrate(
     nodes[0, 0], nodes[0, 1] = pos.reshape(-1, 3), vel.reshape(-1, 3)
     bounces = _bounce_counts(bounced, batch)
     may_bounce = bounces < rows.max_bounces  # (N,) rows with a bounce left
+    any_may = bool(may_bounce.any())
     lowest_table = float(rows.table_z.max())  # below it some row may have reached its table
     # secant steps placing a contact: two suffice step by step (and keep the simulation what
     # it always was, bit for bit); a strided step needs four for ~1e-6 m
@@ -196,7 +197,7 @@ def _integrate(
         if j == n_nodes - 1:
             break
         new = _rk4(node, field, stages, out=nodes[j + 1, :2])
-        if may_bounce.any() and new[0, :, 2].min() < lowest_table:
+        if any_may and new[0, :, 2].min() < lowest_table:
             hit = (new[0, :, 2] < rows.table_z) & (new[1, :, 2] < 0) & may_bounce
             if hit.any():
                 idx = np.flatnonzero(hit)
@@ -209,6 +210,7 @@ def _integrate(
                     field = _Field(rows, n, rows.lift(spin))
                 bounces[idx] += 1
                 may_bounce = bounces < rows.max_bounces
+                any_may = bool(may_bounce.any())
                 contacts.append((j, idx, *contact))
     if stride == 1:
         # a copy: a view would keep every node's velocity and acceleration alive with it
