@@ -127,9 +127,22 @@ def test_bounces_before_the_start_count_against_max_bounces():
         assert flights[1, -1, 2] < -0.3  # its one bounce was used: it falls through
         alone = phys.integrate(pos[:1], vel[:1], 40, 0.01, stride)[0]
         np.testing.assert_allclose(flights[0], alone, rtol=0, atol=1e-12)  # BLAS bits (stride)
-    for bad in (np.array([0.5, 1.0]), np.array([0, 1, 1]), np.array([-1, 0]), [[0, 1]] * 2):
+    np.testing.assert_array_equal(phys.integrate(pos, vel, 40, 0.01, bounced=[False, True]),
+                                  phys.integrate(pos, vel, 40, 0.01, bounced=[0, 1]))
+    wrapped = np.array([2**63, 0], dtype=np.uint64)  # negative as int64
+    for bad in (np.array([0.5, 1.0]), np.array([0, 1, 1]), np.array([-1, 0]), [[0, 1]] * 2,
+                [[0, 1]], wrapped):
         with pytest.raises(ValueError, match="bounced must be counts >= 0"):
             phys.integrate(pos, vel, 10, 0.01, bounced=bad)
+
+
+def test_parameters_given_as_numpy_scalars_are_plain_numbers():
+    phys = BallPhysics(drag=np.array(0.12), table_z=np.float32(0.5), max_bounces=2.0)
+    assert (type(phys.drag), type(phys.table_z), type(phys.max_bounces)) == (float, float, int)
+    pos, vel = np.array([[0.0, 0.0, 0.8]]), np.array([[0.0, 2.0, 0.0]])
+    np.testing.assert_array_equal(
+        phys.integrate(pos, vel, 50, 0.01),
+        BallPhysics(drag=0.12, table_z=0.5, max_bounces=2).integrate(pos, vel, 50, 0.01))
 
 
 # Computed with the spin-free code before spin and domain randomisation were added: the paper's

@@ -121,6 +121,8 @@ def test_batched_prediction_matches_shapes(predictor, flight):
         (dict(obs=lambda o: np.where(o > 1e9, 0, np.inf)), ValueError, r"inf"),
         (dict(obs=lambda o: o.astype(str)), TypeError, r"obs must be numeric"),
         (dict(times=lambda t: [str(x) for x in t]), TypeError, r"times must be numeric"),
+        (dict(times=lambda t: (t * 1e9).astype("timedelta64[ns]")), TypeError,
+         r"times must be numbers \(seconds\), got dtype timedelta64"),
         (dict(pred=lambda q, t: q - 5.0), ValueError, r"before the trajectory start"),
         (dict(pred=lambda q, t: t[0] + np.array([2.0])), ValueError, r"past the horizon"),
         (dict(pred=lambda q, t: np.array([])), ValueError, r"pred_times must be a non-empty"),

@@ -27,6 +27,7 @@ from tvae.checkpoint import FORMAT_KEY, read_checkpoint
 from tvae.forecast import Forecast
 from tvae.forecaster import build_forecaster
 from tvae.query import GridQuery, QueryChecker, check_count, check_seed
+from tvae.streams import torch_stream
 
 if TYPE_CHECKING:
     from tvae.streaming import Session
@@ -64,10 +65,8 @@ class Predictor:
         self.dim: int = self.config.dim
         self.dt: float = self.config.dt
         self.checker = QueryChecker(self.config)
-        # unseeded calls continue one stream (seeded once from the OS: reseeding costs more
-        # than a small prediction); seeded calls restart their own generator
-        self._fresh = torch.Generator(device=self.device)
-        self._fresh.seed()
+        # unseeded calls continue one stream (`tvae.streams`); seeded calls restart their own
+        self._fresh = torch_stream(self.device)
         self._seeded = torch.Generator(device=self.device)
 
     @property
@@ -170,7 +169,7 @@ class Predictor:
         same draws, so that its samples do not depend on the batch.
         """
         batch = len(values)
-        gen = self._fresh if seed is None else self._seeded.manual_seed(seed)
+        gen = self._fresh.get() if seed is None else self._seeded.manual_seed(seed)
         if sampler is not None:
             shape = (n_samples, batch if seed is None else 1, sampler.latent_dim)
             eps = torch.randn(shape, generator=gen, device=self.device).expand(-1, batch, -1)

@@ -165,6 +165,9 @@ def as_float_array(value: Any, name: str, where: str = "") -> np.ndarray:
     if arr.dtype.kind not in "biuf":  # bool, integers, floats
         if arr.dtype.kind == "c":
             raise TypeError(f"{where}{name} must be real, got complex values")
+        if arr.dtype.kind in "mM":
+            raise TypeError(f"{where}{name} must be numbers (seconds), got dtype {arr.dtype}: "
+                            f"convert, e.g. (t - t[0]) / np.timedelta64(1, 's')")
         raise TypeError(f"{where}{name} must be numeric, got dtype {arr.dtype}")
     return arr.astype(np.float64, copy=False)
 

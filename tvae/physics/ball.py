@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tvae.physics.bounce import rebound
 
@@ -65,11 +66,15 @@ class BallPhysics:
             raise ValueError(f"max_bounces must be an integer >= 0, got {bounces}")
         if not (np.isfinite(self.radius) and self.radius > 0):
             raise ValueError(f"radius must be a finite number > 0, got {self.radius}")
+        # plain numbers: hashable (the integrator caches rows per model) and printable
         object.__setattr__(self, "bounce", tuple(float(b) for b in self.bounce))
+        for name in ("drag", "table_z", "gravity", "magnus", "friction", "radius"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        object.__setattr__(self, "max_bounces", int(bounces))
 
     def integrate(
         self, pos0: np.ndarray, vel0: np.ndarray, n_steps: int, dt: float, stride: int = 1,
-        bounced: np.ndarray | None = None, spin: np.ndarray | None = None,
+        bounced: ArrayLike | None = None, spin: np.ndarray | None = None,
     ) -> np.ndarray:
         """Positions at times 0, dt, …, (n_steps-1)·dt from initial states.
 
@@ -79,8 +84,9 @@ class BallPhysics:
         bounces and flies the rest of the step. With stride > 1 the positions between steps
         are quintic Hermite interpolants of the step ends' positions, velocities and
         accelerations (piecewise around a bounce): far fewer Python-level steps for ~2e-6 m of
-        difference at stride 8 and ~2e-5 m at stride 14 (0.08 s) and 180 Hz. `bounced` (batch
-        shape): bounces that already happened before the initial states (default none).
+        difference at stride 8 and ~2e-5 m at stride 14 (0.08 s) and 180 Hz. `bounced`:
+        bounces that already happened before the initial states, integer counts >= 0 (or
+        bools) broadcastable to the batch shape (default none).
         `spin` (..., 3): initial angular velocity (rad/s), constant in flight (the air's torque
         on it is neglected) and changed by bounces; None or zero skips the Magnus terms.
         """
@@ -104,7 +110,7 @@ def integrate_flights(
 class _Rows:
     """The model's parameters per integrated row (flight or sample), so that one loop
     integrates rows that each have their own physics. Leading dimension N, or 1 for
-    parameters all rows share (broadcast: as fast as scalars)."""
+    parameters all rows share (`_Field` broadcasts those it uses at every step once)."""
 
     drag: np.ndarray  # (N, 1)
     magnus: np.ndarray  # (N, 1)
@@ -171,11 +177,13 @@ def _integrate(
     if spin0 is not None:
         spin = np.array(np.broadcast_to(spin0, (*batch, 3)), dtype=np.float64).reshape(-1, 3)
     dt_array = np.asarray(dt, dtype=np.float64)
-    if dt_array.shape not in ((), (n,)) or not (
-            0 < float(dt_array) < math.inf if dt_array.ndim == 0 else
-            (np.isfinite(dt_array) & (dt_array > 0)).all()):
+    if dt_array.ndim == 0:
+        good_dt = 0 < float(dt_array) < math.inf
+    else:
+        good_dt = dt_array.shape == (n,) and bool((np.isfinite(dt_array) & (dt_array > 0)).all())
+    if not good_dt:
         raise ValueError(f"dt must be finite and > 0, a number or one per flight, got {dt}")
-    # step length: a float when shared (array arithmetic on a per-row column costs ~3x)
+    # step length: a float when shared, else (N, 1) per row
     h = stride * float(dt) if dt_array.ndim == 0 else stride * dt_array[:, None]
     rows = _Rows.shared(physics[0]) if len(physics) == 1 else _Rows.of(physics)
     field = _Field(rows, n, rows.lift(spin))
@@ -222,19 +230,19 @@ def _integrate(
     return out.reshape(*batch, n_steps, 3)
 
 
-def _bounce_counts(bounced: np.ndarray | None, batch: tuple[int, ...]) -> np.ndarray:
+def _bounce_counts(bounced: ArrayLike | None, batch: tuple[int, ...]) -> np.ndarray:
     """`bounced` (broadcastable to the batch shape; None: none) → (N,) int64, checked."""
     counts = np.zeros(batch, dtype=np.int64)
     if bounced is None:
         return counts.reshape(-1)
     bounced = np.asarray(bounced)
-    fits = bounced.dtype.kind in "iu" and not (bounced < 0).any()
+    fits = bounced.dtype.kind in "biu"
     if fits:
         try:
-            counts[...] = bounced  # raises unless bounced broadcasts to the batch shape
+            counts[...] = np.broadcast_to(bounced, batch)
         except ValueError:
             fits = False
-    if not fits:
+    if not fits or (counts < 0).any():  # negative, or a uint64 past int64 wrapped around
         raise ValueError(f"bounced must be counts >= 0 (integers) broadcastable to the batch "
                          f"shape {batch}, got {bounced.dtype} of shape {bounced.shape}")
     return counts.reshape(-1)

@@ -23,6 +23,7 @@ from tvae.physics.fit import (
     polynomial_posterior,
     powers,
 )
+from tvae.streams import numpy_stream
 
 # the integrator's default step (s): ~2e-5 m from the step-by-step solution at 100 and 180 Hz
 # (RK4 with quintic Hermite interpolation between steps, see `BallPhysics.integrate`)
@@ -114,9 +115,7 @@ class PhysicsForecaster(nn.Module):
         self.prior_var, self.noise_std = config.prior_var, config.noise_std
         self.stride = config.integration_stride or max(1, round(INTEGRATION_STEP / self.dt))
         self.window, self.state_at = config.window, config.state_at
-        # unseeded draws continue one stream, seeded once from the OS (seeding costs ~40 µs,
-        # ~1 % of a prediction; numpy's generators lock, so threads may share it)
-        self._rng = np.random.default_rng()
+        self._rng = numpy_stream()  # for unseeded draws (`tvae.streams`)
 
     def fit(self, flights: Sequence[tuple[np.ndarray, np.ndarray]]) -> PhysicsForecaster:
         """A forecaster with drag, bounce factors and table height estimated from `flights`
@@ -185,7 +184,7 @@ class PhysicsForecaster(nn.Module):
         fit = self._posteriors(values, mask)
         coefs = []
         for mean, chol in zip(fit.mean, fit.chol, strict=True):
-            rng = self._rng if seed is None else np.random.default_rng(seed)
+            rng = self._rng.get() if seed is None else np.random.default_rng(seed)
             coefs.append(draw_coefficients(mean, chol, n_samples, rng))  # (S, k+1, 3)
         out = self._fly(np.stack(coefs, axis=1), fit, np.float32)  # (S, B, k+1, 3) → (S, B, T, 3)
         return torch.from_numpy(out).to(values.device)
@@ -240,11 +239,12 @@ class PhysicsForecaster(nn.Module):
         flown = self.physics.integrate(coef[:, :, 0], coef[:, :, 1], span, self.dt,
                                        self.stride, fit.bounced)  # (S, B, span, 3)
         out = np.empty((n_samples, batch, T, 3), dtype)
-        for b in range(batch):
-            s = starts[b]
-            out[:, b, s:] = flown[:, b, : T - s]
-            if s > 0:  # before the state, the sampled polynomial: (s, k+1) @ (S, k+1, 3)
-                out[:, b, :s] = powers(grid_t[:s] - grid_t[s], self.degree) @ coef[:, b]
+        with np.errstate(over="ignore"):  # a diverging flight is inf: the caller says so
+            for b in range(batch):
+                s = starts[b]
+                out[:, b, s:] = flown[:, b, : T - s]
+                if s > 0:  # before the state, the sampled polynomial: (s, k+1) @ (S, k+1, 3)
+                    out[:, b, :s] = powers(grid_t[:s] - grid_t[s], self.degree) @ coef[:, b]
         return out
 
 

@@ -1,0 +1,55 @@
+"""Random streams for unseeded predictions: seeded from the OS once, not once per call.
+
+Seeding a generator from the OS costs more than drawing a small prediction's noise, so
+unseeded calls continue one stream. A stream must not be shared by accident, though: a
+predictor copied (`copy.deepcopy`, pickle) or inherited by a forked worker would otherwise
+draw the very same "random" samples as its original. `FreshStream` reseeds from the OS in
+each new process and in each copy.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Callable
+from typing import Any, Generic, TypeVar
+
+import numpy as np
+import torch
+
+G = TypeVar("G")
+
+
+class FreshStream(Generic[G]):
+    """A generator made by `make()` (which seeds it from the OS), made again after a fork and
+    in every copy or unpickled instance."""
+
+    def __init__(self, make: Callable[[], G]) -> None:
+        self._make = make
+        self._pid: int | None = None
+        self._gen: G | None = None
+
+    def get(self) -> G:
+        if self._pid != os.getpid():
+            self._gen, self._pid = self._make(), os.getpid()
+        return self._gen
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"_make": self._make, "_pid": None, "_gen": None}
+
+    def __deepcopy__(self, memo: dict) -> FreshStream[G]:
+        return FreshStream(self._make)
+
+
+def numpy_stream() -> FreshStream[np.random.Generator]:
+    return FreshStream(np.random.default_rng)
+
+
+def torch_stream(device: torch.device | str) -> FreshStream[torch.Generator]:
+    return FreshStream(functools.partial(_os_seeded_generator, torch.device(device)))
+
+
+def _os_seeded_generator(device: torch.device) -> torch.Generator:
+    gen = torch.Generator(device=device)
+    gen.seed()
+    return gen
