@@ -252,6 +252,37 @@ def lstm_run(tmp_path_factory):
             "trained": tvae.load_predictor(root / "run/checkpoints/best.ckpt"), "root": root}
 
 
+def test_a_short_query_rolls_out_and_flies_only_as_far_as_asked(lstm_run, monkeypatch):
+    flight = lstm_run["dm"].test_flights[0]
+    t, y = flight.times, flight.positions
+    calls = {"lstm steps": 0, "flown steps": []}
+    rollout, fly = RecurrentForecaster._predict, BallPhysics.integrate
+
+    def counted_rollout(self, *args):
+        calls["lstm steps"] += 1
+        return rollout(self, *args)
+
+    def counted_fly(self, pos, vel, n_steps, *args):
+        calls["flown steps"].append(n_steps)
+        return fly(self, pos, vel, n_steps, *args)
+
+    monkeypatch.setattr(RecurrentForecaster, "_predict", counted_rollout)
+    monkeypatch.setattr(BallPhysics, "integrate", counted_fly)
+    for p in (lstm_run["trained"], _physics_predictor()):
+        whole = p.predict(t[:30], y[:30], t[30:], n_samples=6, seed=2).samples
+        before = dict(calls, **{"flown steps": list(calls["flown steps"])})
+        short = p.predict(t[:30], y[:30], t[30:36], n_samples=6, seed=2).samples
+        np.testing.assert_array_equal(short, whole[:, :6])  # the same steps, bit for bit
+        if p.kind == "lstm":  # one call for the given past, then one per step up to the last
+            assert calls["lstm steps"] - before["lstm steps"] <= 1 + 6
+        else:  # from the fitted state (within the given 30) to the last step asked for
+            assert calls["flown steps"][-1] <= 36 < len(t) - 30 <= before["flown steps"][-1]
+        # times within the given past, even before the physics fit's state (its polynomial)
+        past = p.predict(t[:30], y[:30], t[2:8], n_samples=6, seed=2).samples
+        whole = p.predict(t[:30], y[:30], t[2:], n_samples=6, seed=2).samples
+        np.testing.assert_array_equal(past, whole[:, :6])
+
+
 def test_lstm_learns_and_its_recursive_error_grows_with_the_horizon(lstm_run):
     flights = lstm_run["dm"].test_flights
     before = future_errors(lstm_run["untrained"], flights).mean()

@@ -85,7 +85,9 @@ class PhysicsAnchor:
         if not len(rows):
             return samples
         idx = torch.from_numpy(rows).to(samples.device)
-        path = self.physics.mean_path(values[idx], mask[idx])  # (b, T, D) float64
+        # (b, T', D) float64: the ball flies only to the last step asked for
+        path = self.physics.mean_path(values[idx], mask[idx],
+                                      None if steps is None else int(steps[-1]) + 1)
         target = path if steps is None else path[:, steps]  # (b, R, D)
         # in float64 on the CPU, trajectory by trajectory: the same bits whatever the batch
         part = samples.index_select(1, idx).cpu().double().numpy()  # (S, b, R, D)

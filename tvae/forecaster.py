@@ -141,11 +141,14 @@ class Forecaster(Protocol):
     min_observations: int  # fewest given observations it can predict from
 
     def sample(self, values: torch.Tensor, mask: torch.Tensor, n_samples: int,
-               generator: torch.Generator | None = None) -> torch.Tensor:
+               generator: torch.Generator | None = None,
+               n_steps: int | None = None) -> torch.Tensor:
         """Trajectories given the past on the grid: (B, T, D) metres + (B, T) mask →
-        (S, B, T, D) metres. With a `generator`, every trajectory of the batch gets the same
-        random draws (common random numbers): a trajectory's samples then depend on the
-        generator's state and that trajectory only, not on the rest of the batch."""
+        (S, B, T, D) metres, or only their first `n_steps` steps (S, B, n_steps, D), equal to
+        those of the whole grid: recursive models stop there. With a `generator`, every
+        trajectory of the batch gets the same random draws (common random numbers): a
+        trajectory's samples then depend on the generator's state and that trajectory only,
+        not on the rest of the batch."""
         ...
 
     def loss_terms(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -179,7 +179,9 @@ class Predictor:
                 out = sampler.sample_steps(values, mask, eps, steps, span)
             anchor = getattr(self.forecaster, "anchor", None)
             return out if anchor is None else anchor.apply(out, values, mask, steps)
-        grid = self.forecaster.sample(values, mask, n_samples, None if seed is None else gen)
+        # only up to the last step asked for: recursive models (LSTM, ball flight) stop there
+        grid = self.forecaster.sample(values, mask, n_samples, None if seed is None else gen,
+                                      int(steps[-1]) + 1)
         if steps[-1] - steps[0] + 1 == len(steps):  # a block of steps: a view, not a gather
             return grid[:, :, int(steps[0]): int(steps[-1]) + 1]
         return grid[:, :, torch.from_numpy(steps).to(self.device)]

@@ -96,8 +96,11 @@ class RecurrentForecaster(nn.Module):
         mask: torch.Tensor,
         n_samples: int,
         generator: torch.Generator | None = None,
+        n_steps: int | None = None,
     ) -> torch.Tensor:
-        """(B, T, D) + (B, T) given past → (S, B, T, D) recursive roll-outs in data units.
+        """(B, T, D) + (B, T) given past → (S, B, T, D) recursive roll-outs in data units, or
+        their first `n_steps` steps only (the roll-out stops there; the noise of every step is
+        drawn all the same, so the steps equal the whole grid's).
 
         Up to a trajectory's last given step its inputs are as in training (observations, or
         zeros with flag 0 where missing); after it, each step's sample is the next input.
@@ -122,13 +125,13 @@ class RecurrentForecaster(nn.Module):
         step = self._stepper(state, len(x))
         width = self.dim + 1
         before = x[:, known - 1, :width]  # the previous step's input (known >= 2)
-        for t in range(known, T):
+        for t in range(known, T if n_steps is None else min(n_steps, T)):
             fed = torch.cat([out[:, t - 1], torch.ones_like(out[:, t - 1, :1])], dim=-1)
             inp = torch.where((t - 1 > last)[:, None], fed, x[:, t, :width])  # (S·B, D+1)
             if self.differences:
                 inp, before = self._with_difference(inp, before), inp
             out[:, t] = self._predict(inp, step(inp)) + noise[:, t]
-        return self.scaler.inverse(out).unflatten(0, (n_samples, batch))
+        return self.scaler.inverse(out[:, :n_steps]).unflatten(0, (n_samples, batch))
 
     def _stepper(self, state: tuple[torch.Tensor, torch.Tensor], rows: int):
         """One recursion step from the LSTM's (L, N, H) state: input (N, D+1) → the top

@@ -190,8 +190,10 @@ class TrajectoryVAE(nn.Module):
         mask: torch.Tensor,
         n_samples: int,
         generator: torch.Generator | None = None,
+        n_steps: int | None = None,
     ) -> torch.Tensor:
-        """Trajectories drawn given the past: (B, T, D) + (B, T) → (S, B, T, D) in metres.
+        """Trajectories drawn given the past: (B, T, D) + (B, T) → (S, B, T, D) in metres
+        (the first `n_steps` steps only when given).
 
         Encodes the past once, draws S latents and decodes them in one batch; a physics
         anchor then moves each trajectory's samples to the blended mean.
@@ -199,7 +201,9 @@ class TrajectoryVAE(nn.Module):
         eps = torch.randn((n_samples, len(values), self.latent_dim), generator=generator,
                           device=values.device)
         samples = self.sampler().sample_steps(values, mask.bool(), eps)
-        return samples if self.anchor is None else self.anchor.apply(samples, values, mask)
+        if self.anchor is not None:
+            samples = self.anchor.apply(samples, values, mask)
+        return samples[:, :, :n_steps]
 
     @property
     def noise_var(self) -> torch.Tensor:

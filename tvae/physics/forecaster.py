@@ -176,9 +176,11 @@ class PhysicsForecaster(nn.Module):
         return idx[-self.n_fit:], 0
 
     def sample(self, values: torch.Tensor, mask: torch.Tensor, n_samples: int,
-               generator: torch.Generator | None = None) -> torch.Tensor:
-        """(B, T, 3) + (B, T) → (S, B, T, 3) in data units. With a generator every
-        trajectory's posterior draws start from the same seed (see `Forecaster.sample`)."""
+               generator: torch.Generator | None = None,
+               n_steps: int | None = None) -> torch.Tensor:
+        """(B, T, 3) + (B, T) → (S, B, n_steps or T, 3) in data units: the ball flies only as
+        far as asked. With a generator every trajectory's posterior draws start from the same
+        seed (see `Forecaster.sample`)."""
         seed = None if generator is None else int(torch.randint(
             2**62, (1,), generator=generator, device=generator.device))
         fit = self._posteriors(values, mask)
@@ -186,14 +188,15 @@ class PhysicsForecaster(nn.Module):
         for mean, chol in zip(fit.mean, fit.chol, strict=True):
             rng = self._rng.get() if seed is None else np.random.default_rng(seed)
             coefs.append(draw_coefficients(mean, chol, n_samples, rng))  # (S, k+1, 3)
-        out = self._fly(np.stack(coefs, axis=1), fit, np.float32)  # (S, B, k+1, 3) → (S, B, T, 3)
+        out = self._fly(np.stack(coefs, axis=1), fit, n_steps, np.float32)  # (S, B, T', 3)
         return torch.from_numpy(out).to(values.device)
 
-    def mean_path(self, values: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
-        """(B, T, 3) + (B, T) → (B, T, 3) float64 data units: the trajectory of the posterior
-        mean state, the model's point forecast (without drawing samples)."""
+    def mean_path(self, values: torch.Tensor, mask: torch.Tensor,
+                  n_steps: int | None = None) -> np.ndarray:
+        """(B, T, 3) + (B, T) → (B, n_steps or T, 3) float64 data units: the trajectory of the
+        posterior mean state, the model's point forecast (without drawing samples)."""
         fit = self._posteriors(values, mask)
-        return self._fly(fit.mean[None], fit)[0]
+        return self._fly(fit.mean[None], fit, n_steps)[0]
 
     def _posteriors(self, values: torch.Tensor, mask: torch.Tensor) -> _Posteriors:
         """Per trajectory, the polynomial posterior of its fit window (ValueError when it has
@@ -227,24 +230,28 @@ class PhysicsForecaster(nn.Module):
             chols.append(chol)
         return _Posteriors(np.array(means), np.array(chols), starts, bounced, T)
 
-    def _fly(self, coef: np.ndarray, fit: _Posteriors,
+    def _fly(self, coef: np.ndarray, fit: _Posteriors, n_steps: int | None = None,
              dtype: type[np.floating] = np.float64) -> np.ndarray:
-        """Polynomial coefficients (S, B, k+1, 3) of states at the fit's starts → (S, B, T, 3)
-        in `dtype` (rounded from float64 as it is copied in): the ball model from each start
-        on, the polynomial itself before it."""
+        """Polynomial coefficients (S, B, k+1, 3) of states at the fit's starts → the first
+        n_steps (default all T) grid steps (S, B, n_steps, 3) in `dtype` (rounded from float64
+        as it is copied in): the ball model from each start on, the polynomial itself before
+        it. The steps are those of the whole grid's flight, bit for bit."""
         n_samples, batch = coef.shape[:2]
         T, starts = fit.n_steps, fit.starts
+        n = T if n_steps is None else n_steps
         grid_t = np.arange(T) * self.dt
-        span = T - int(starts.min())
+        span = max(n - int(starts.min()), 0)
         flown = self.physics.integrate(coef[:, :, 0], coef[:, :, 1], span, self.dt,
                                        self.stride, fit.bounced)  # (S, B, span, 3)
-        out = np.empty((n_samples, batch, T, 3), dtype)
+        out = np.empty((n_samples, batch, n, 3), dtype)
         with np.errstate(over="ignore"):  # a diverging flight is inf: the caller says so
             for b in range(batch):
-                s = starts[b]
-                out[:, b, s:] = flown[:, b, : T - s]
+                s = int(starts[b])
+                if s < n:
+                    out[:, b, s:] = flown[:, b, : n - s]
                 if s > 0:  # before the state, the sampled polynomial: (s, k+1) @ (S, k+1, 3)
-                    out[:, b, :s] = powers(grid_t[:s] - grid_t[s], self.degree) @ coef[:, b]
+                    before = powers(grid_t[:s] - grid_t[s], self.degree) @ coef[:, b]
+                    out[:, b, :s] = before[:, :n]
         return out
 
 
