@@ -78,14 +78,14 @@ class LineForecaster(torch.nn.Module):
         super().__init__()
         self.config = ForecasterConfig(n_steps, dim, dt, (0.0,) * dim, (1.0,) * dim)
 
-    def sample(self, values, mask, n_samples, generator=None):
+    def sample(self, values, mask, n_samples, generator=None, n_steps=None):
         out = []
         for v, m in zip(values, mask, strict=True):
             idx = torch.nonzero(m)[:, 0]
             i, j = int(idx[0]), int(idx[-1])
             slope = (v[j] - v[i]) / (j - i)
             out.append(v[i] + slope * (torch.arange(len(m))[:, None] - i))
-        return torch.stack(out)[None].repeat(n_samples, 1, 1, 1)
+        return torch.stack(out)[None, :, :n_steps].repeat(n_samples, 1, 1, 1)
 
     @property
     def noise_var(self):
