@@ -277,6 +277,10 @@ def test_a_short_query_rolls_out_and_flies_only_as_far_as_asked(lstm_run, monkey
             assert calls["lstm steps"] - before["lstm steps"] <= 1 + 6
         else:  # from the fitted state (within the given 30) to the last step asked for
             assert calls["flown steps"][-1] <= 36 < len(t) - 30 <= before["flown steps"][-1]
+        between = [t[30], 0.5 * (t[35] + t[36])]  # the last needs steps 35 and 36
+        half = p.predict(t[:30], y[:30], between, n_samples=6, seed=2).samples
+        whole_between = p.predict(t[:30], y[:30], [*between, t[-1]], n_samples=6, seed=2)
+        np.testing.assert_array_equal(half, whole_between.samples[:, :2])
         # times within the given past, even before the physics fit's state (its polynomial)
         past = p.predict(t[:30], y[:30], t[2:8], n_samples=6, seed=2).samples
         whole = p.predict(t[:30], y[:30], t[2:], n_samples=6, seed=2).samples

@@ -144,7 +144,7 @@ class Forecaster(Protocol):
                generator: torch.Generator | None = None,
                n_steps: int | None = None) -> torch.Tensor:
         """Trajectories given the past on the grid: (B, T, D) metres + (B, T) mask →
-        (S, B, T, D) metres, or only their first `n_steps` steps (S, B, n_steps, D), equal to
+        (S, B, T, D) metres, or only their first `n_steps` ≤ T steps (S, B, n_steps, D), equal to
         those of the whole grid: recursive models stop there. With a `generator`, every
         trajectory of the batch gets the same random draws (common random numbers): a
         trajectory's samples then depend on the generator's state and that trajectory only,

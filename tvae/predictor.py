@@ -4,14 +4,15 @@
     f = p.predict(times, obs, pred_times, n_samples=30)
     f.mean (K, D), f.cov (K, D, D), f.samples (S, K, D)
 
-Plain Python on top of torch: no Hydra, no Lightning. Every model kind gives samples of whole
+Plain Python on top of torch: no Hydra, no Lightning. Every model kind gives samples of
 trajectories on its time grid; this module checks the query (`tvae.query`), puts it on the grid
 and interpolates the samples at the requested times (linearly between grid steps). Models that
 sample from latent noise (the TVAE, in torch or ONNX Runtime) decode only the grid steps the
-query needs.
+query needs; the recursive ones (LSTM, ball flight) stop after the last of them.
 
 Reproducibility: with `seed`, a trajectory's samples depend on the seed and that trajectory
-only, so `predict_batch(..., seed=s)[i]` equals `predict(..., seed=s)` for trajectory i.
+only, so `predict_batch(..., seed=s)[i]` equals `predict(..., seed=s)` for trajectory i (to
+float32 rounding: a batch's products may round differently).
 """
 
 from __future__ import annotations

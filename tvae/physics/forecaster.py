@@ -238,7 +238,7 @@ class PhysicsForecaster(nn.Module):
         it. The steps are those of the whole grid's flight, bit for bit."""
         n_samples, batch = coef.shape[:2]
         T, starts = fit.n_steps, fit.starts
-        n = T if n_steps is None else n_steps
+        n = T if n_steps is None else min(n_steps, T)
         grid_t = np.arange(T) * self.dt
         span = max(n - int(starts.min()), 0)
         flown = self.physics.integrate(coef[:, :, 0], coef[:, :, 1], span, self.dt,
