@@ -287,6 +287,17 @@ def test_a_short_query_rolls_out_and_flies_only_as_far_as_asked(lstm_run, monkey
         np.testing.assert_array_equal(past, whole[:, :6])
 
 
+def test_sampling_a_bad_number_of_steps_says_so(lstm_run, predictor):
+    flight = lstm_run["dm"].test_flights[0]
+    for p in (lstm_run["trained"], _physics_predictor(), predictor):  # LSTM, physics, TVAE
+        q = p.checker.query(flight.times[:30], flight.positions[:30], flight.times[30:31])
+        values, mask = torch.from_numpy(q.values[None]).float(), torch.from_numpy(q.mask[None])
+        assert p.forecaster.sample(values, mask, 2, n_steps=3).shape == (2, 1, 3, 3)
+        for bad in (0, -1, p.n_steps + 1, 2.5, True):
+            with pytest.raises(ValueError, match=r"n_steps must be an integer in 1\.\."):
+                p.forecaster.sample(values, mask, 2, n_steps=bad)
+
+
 def test_lstm_learns_and_its_recursive_error_grows_with_the_horizon(lstm_run):
     flights = lstm_run["dm"].test_flights
     before = future_errors(lstm_run["untrained"], flights).mean()

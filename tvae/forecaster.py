@@ -161,6 +161,18 @@ class Forecaster(Protocol):
         ...
 
 
+def sampled_steps(n_steps: Any, total: int) -> int:
+    """How many steps `Forecaster.sample` returns for its `n_steps` (checked) on a grid of
+    `total`: all when None."""
+    if n_steps is None:
+        return total
+    if isinstance(n_steps, bool) or not isinstance(n_steps, int | np.integer) or \
+            not 1 <= n_steps <= total:
+        raise ValueError(f"n_steps must be an integer in 1..{total} (the grid's steps), got "
+                         f"{n_steps!r}")
+    return int(n_steps)
+
+
 def forecaster_class(kind: str) -> type:
     if kind not in KINDS:
         raise ValueError(f"unknown model kind {kind!r} (known: {', '.join(KINDS)})")

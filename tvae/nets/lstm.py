@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from tvae.forecaster import ForecasterConfig
+from tvae.forecaster import ForecasterConfig, sampled_steps
 from tvae.nets.common import Standardizer, gaussian_nll
 
 CELL_ROWS = 512  # up to this many rows (samples × trajectories), recursion steps by cells
@@ -108,6 +108,7 @@ class RecurrentForecaster(nn.Module):
         With a generator every trajectory gets the same step noise (see `Forecaster.sample`).
         """
         batch, T = mask.shape
+        n_out = sampled_steps(n_steps, T)
         if not mask.any(1).all():
             raise ValueError("the LSTM needs at least 1 observation: it predicts each step "
                              "from the ones before")
@@ -125,13 +126,13 @@ class RecurrentForecaster(nn.Module):
         step = self._stepper(state, len(x))
         width = self.dim + 1
         before = x[:, known - 1, :width]  # the previous step's input (known >= 2)
-        for t in range(known, T if n_steps is None else min(n_steps, T)):
+        for t in range(known, n_out):
             fed = torch.cat([out[:, t - 1], torch.ones_like(out[:, t - 1, :1])], dim=-1)
             inp = torch.where((t - 1 > last)[:, None], fed, x[:, t, :width])  # (S·B, D+1)
             if self.differences:
                 inp, before = self._with_difference(inp, before), inp
             out[:, t] = self._predict(inp, step(inp)) + noise[:, t]
-        return self.scaler.inverse(out[:, :n_steps]).unflatten(0, (n_samples, batch))
+        return self.scaler.inverse(out[:, :n_out]).unflatten(0, (n_samples, batch))
 
     def _stepper(self, state: tuple[torch.Tensor, torch.Tensor], rows: int):
         """One recursion step from the LSTM's (L, N, H) state: input (N, D+1) → the top

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from tvae.forecaster import ForecasterConfig
+from tvae.forecaster import ForecasterConfig, sampled_steps
 from tvae.nets.common import Standardizer, gaussian_nll, mlp
 from tvae.nets.tvae_sampler import LOGVAR_MAX, TVAESampler
 
@@ -203,7 +203,7 @@ class TrajectoryVAE(nn.Module):
         samples = self.sampler().sample_steps(values, mask.bool(), eps)
         if self.anchor is not None:
             samples = self.anchor.apply(samples, values, mask)
-        return samples[:, :, :n_steps]
+        return samples[:, :, :sampled_steps(n_steps, samples.shape[2])]
 
     @property
     def noise_var(self) -> torch.Tensor:

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from tvae.forecaster import ForecasterConfig
+from tvae.forecaster import ForecasterConfig, sampled_steps
 from tvae.nets.common import gaussian_nll
 from tvae.physics.ball import BallPhysics
 from tvae.physics.fit import (
@@ -238,7 +238,7 @@ class PhysicsForecaster(nn.Module):
         it. The steps are those of the whole grid's flight, bit for bit."""
         n_samples, batch = coef.shape[:2]
         T, starts = fit.n_steps, fit.starts
-        n = T if n_steps is None else min(n_steps, T)
+        n = sampled_steps(n_steps, T)
         grid_t = np.arange(T) * self.dt
         span = max(n - int(starts.min()), 0)
         flown = self.physics.integrate(coef[:, :, 0], coef[:, :, 1], span, self.dt,
@@ -250,6 +250,7 @@ class PhysicsForecaster(nn.Module):
                 if s < n:
                     out[:, b, s:] = flown[:, b, : n - s]
                 if s > 0:  # before the state, the sampled polynomial: (s, k+1) @ (S, k+1, 3)
+                    # (all s steps, then the first n: the whole grid's products, bit for bit)
                     before = powers(grid_t[:s] - grid_t[s], self.degree) @ coef[:, b]
                     out[:, b, :s] = before[:, :n]
         return out
