@@ -86,3 +86,46 @@ def test_quantiles_intervals_and_lazy_moments():
         f.quantile(1.5)
     with pytest.raises(ValueError, match="interval level"):
         f.interval(1.0)
+
+
+def test_unsorted_forecast_times_cross_in_time_order():
+    """`predict` accepts unsorted prediction times; a crossing follows time, not the order
+    in which the times were asked for (the default direction too)."""
+    rng = np.random.default_rng(2)
+    times = np.linspace(0.0, 1.0, 51)
+    start = np.c_[np.zeros(20), rng.normal(2.0, 0.05, 20), np.zeros(20)]
+    vel = np.c_[np.zeros(20), rng.normal(-3.0, 0.2, 20), np.zeros(20)]
+    samples = _lines(times, start, vel)
+    order = rng.permutation(len(times))
+    sorted_ = Forecast(times, samples, np.zeros(3)).crossing("y", 0.5)
+    shuffled = Forecast(times[order], samples[:, order], np.zeros(3)).crossing("y", 0.5)
+    assert shuffled.direction == sorted_.direction == -1
+    np.testing.assert_array_equal(shuffled.times, sorted_.times)
+    np.testing.assert_array_equal(shuffled.positions, sorted_.positions)
+    np.testing.assert_allclose(sorted_.times, (0.5 - start[:, 1]) / vel[:, 1], atol=1e-5)
+
+
+def test_bad_forecast_arguments_name_the_problem():
+    times = np.linspace(0.0, 1.0, 11)
+    samples = _lines(times, np.zeros((4, 3)), np.ones((4, 3)))
+    f = Forecast(times, samples, np.zeros(3))
+    for bad, match in [({"axis": True}, "axis"), ({"direction": True}, "direction"),
+                       ({"direction": 1.0}, "direction"), ({"value": "0.5"}, "value"),
+                       ({"value": np.nan}, "value"), ({"value": [0.5]}, "value")]:
+        with pytest.raises(ValueError, match=match):
+            f.crossing(**{"axis": "y", "value": 0.5, **bad})
+    assert type(f.crossing("y", 0.5, direction=np.int64(1)).direction) is int
+    for level in (np.array([0.5]), "0.5", True, np.nan):
+        with pytest.raises(ValueError, match="interval level"):
+            f.interval(level)
+    with pytest.raises(ValueError, match="quantile levels"):
+        f.quantile("0.5")
+    assert f.quantile(0.5).dtype == np.float32 and f.interval(0.5)[0].dtype == np.float32
+    with pytest.raises(ValueError, match="times must be a non-empty 1-D"):
+        Forecast(0.5, samples[:, :1], np.zeros(3))
+    with pytest.raises(ValueError, match="times must be a non-empty 1-D"):
+        Forecast(np.empty(0), samples[:, :0], np.zeros(3))
+    with pytest.raises(ValueError, match="samples must be a float array"):
+        Forecast(times, samples.tolist(), np.zeros(3))
+    with pytest.raises(ValueError, match=r"noise_var must have one variance per axis \(3,\)"):
+        Forecast(times, samples, np.zeros(2))

@@ -81,6 +81,28 @@ def test_bad_files_and_options(tmp_path, exported):
         main(["ckpt=a", "out=b", "colour=red"])
 
 
+@pytest.mark.parametrize("key, value, match", [
+    ("tvae_format", "{bad", "is not a tvae ONNX export"),
+    ("config", None, "metadata entry 'config' is missing"),
+    ("config", "[1, 2]", "metadata entry 'config' is missing or not a JSON dict"),
+    ("noise_var", "[1.0]", r"'noise_var' has shape \(1,\), not \(3,\)"),
+])
+def test_damaged_metadata_is_named(tmp_path, exported, key, value, match):
+    import onnx
+
+    model = onnx.load(str(exported))
+    entries = [(e.key, e.value) for e in model.metadata_props if e.key != key]
+    del model.metadata_props[:]
+    for k, v in [*entries, *([] if value is None else [(key, value)])]:
+        entry = model.metadata_props.add()
+        entry.key, entry.value = k, v
+    damaged = tmp_path / "damaged.onnx"
+    onnx.save(model, str(damaged))
+    with pytest.raises(ValueError, match=match) as err:
+        tvae.load_predictor(damaged)
+    assert str(damaged) in str(err.value)
+
+
 def test_a_missing_optional_runtime_names_its_extra():
     from tvae.extras import optional_module
 

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 import tvae
 from tvae.forecaster import build_forecaster
-from tvae.predictor import MAX_DRAWS, Predictor
+from tvae.predictor import MAX_DRAWS, MAX_POSITIONS, Predictor
 from tvae.query import MAX_SIGMAS
 
 
@@ -70,6 +70,32 @@ def test_too_many_samples_is_a_clear_error(predictor, flight):
     with pytest.raises(ValueError, match="split the batch"):
         predictor.predict_batch([times[:10]] * 64, [obs[:10]] * 64, [times[10:20]] * 64,
                                 n_samples=MAX_DRAWS // 32)
+
+
+def test_too_many_sampled_positions_is_a_clear_error(predictor, flight):
+    """Prediction times may repeat, so the grid does not bound the answer's size: samples ×
+    times does."""
+    times, obs = flight
+    many = np.repeat(times[20:30], 2**11)  # 20480 times
+    with pytest.raises(ValueError, match=rf"over the limit of {MAX_POSITIONS} per call"):
+        predictor.predict(times[:10], obs[:10], many, n_samples=1024)
+    assert predictor.predict(times[:10], obs[:10], many[:64], n_samples=4).samples.shape == \
+        (4, 64, 3)
+
+
+def test_bad_seeds_starts_and_batch_arguments_are_named(predictor, flight):
+    times, obs = flight
+    args = (times[:10], obs[:10], times[10:12])
+    with pytest.raises(ValueError, match=r"seed must be in \[0, 18446744073709551615\]"):
+        predictor.predict(*args, seed=2**64)
+    predictor.predict(*args, seed=2**64 - 1)
+    with pytest.raises(ValueError, match="t_start must be one finite number"):
+        predictor.predict(*args, t_start=True)
+    for bad in ({"t_start": 0.5}, {"times": times[0]}, {"obs": "abc"}):
+        kw = {"times": [args[0]], "obs": [args[1]], "pred_times": [args[2]], **bad}
+        with pytest.raises(TypeError, match=f"predict_batch takes {next(iter(bad))} as one "
+                                            f"entry per trajectory"):
+            predictor.predict_batch(**kw)
 
 
 def test_float32_epoch_seconds_say_why_they_fail(predictor, flight):

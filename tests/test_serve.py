@@ -1,5 +1,6 @@
 """tvae-serve: a round trip, bad requests answered with errors, a clean shutdown on SIGTERM."""
 
+import json
 import re
 import signal
 import socket
@@ -62,6 +63,12 @@ def test_round_trip_matches_the_predictor(server, query, tiny_run, encoding):
 
 @pytest.mark.parametrize("request_, match", [
     (b"not json", "Expecting value"),
+    (b"[" * 100_000, "nested too deeply"),
+    ({"times": "abc", "obs": [[0, 0, 0]], "pred_times": [0.1]}, "'times' must be a .*list of "
+                                                                 "numbers"),
+    ({"times": [0.0, 0.01], "obs": [[0, 0, 0], [0, 0]], "pred_times": [0.1]}, "'obs' must"),
+    ({"times": [0.0], "obs": [[10**400, 0, 0]], "pred_times": [0.1]}, "'obs' must"),
+    ({"times": [0.0], "obs": [[0, 0, 0]], "pred_times": [0.1], "schema": True}, "schema True"),
     (b"[1, 2]", "JSON object"),
     ({"times": [0.0]}, r"missing field\(s\) \['obs', 'pred_times'\]"),
     ({"times": [0.0], "obs": [[0, 0, 0]], "pred_times": [0.1], "colour": 1}, "colour"),
@@ -80,6 +87,61 @@ def test_bad_requests_get_error_replies_and_the_server_keeps_serving(server, que
         with pytest.raises(ServerError, match="pred_times"):
             c.predict(query[0], query[1], query[2] + 10.0)
         assert c.predict(*query, n_samples=4)["mean"].shape == (30, 3)  # still serving
+
+
+def test_a_null_row_is_a_missing_observation_and_extra_frames_an_error(server, query):
+    import zmq
+
+    times, obs, pred = query
+    with Client(server["endpoint"]) as c:
+        rows = obs.tolist()
+        rows[3] = None
+        reply = c.request({"times": times.tolist(), "obs": rows, "pred_times": pred.tolist(),
+                           "seed": 1})
+        nan = obs.copy()
+        nan[3] = np.nan
+        np.testing.assert_array_equal(reply["mean"], c.predict(times, nan, pred, seed=1)["mean"])
+    with zmq.Context() as ctx, ctx.socket(zmq.REQ) as sock:
+        sock.setsockopt(zmq.RCVTIMEO, 5000)
+        sock.connect(server["endpoint"])
+        sock.send_multipart([json.dumps({"times": [0.0], "obs": [[0, 0, 0]],
+                                         "pred_times": [0.1]}).encode(), b"extra"])
+        assert json.loads(sock.recv())["error"] == "a request is one frame (a JSON object), got 2"
+    with Client(server["endpoint"]) as c:  # still serving
+        assert c.predict(*query, n_samples=4)["mean"].shape == (30, 3)
+
+
+def test_a_client_sends_numpy_scalars_as_numbers(server, query):
+    with Client(server["endpoint"]) as c:
+        got = c.predict(*query, n_samples=np.int64(5), seed=np.uint32(3),
+                        t_start=np.float64(query[0][0]), samples=np.bool_(True))
+        want = c.predict(*query, n_samples=5, seed=3, samples=True)
+    np.testing.assert_array_equal(got["samples"], want["samples"])
+
+
+def test_sigterm_during_a_request_still_delivers_its_reply(tiny_run):
+    """SIGTERM stops the server after the request in hand, whose reply (here ~13 MB, seconds
+    to build) must still reach the client before the socket closes."""
+    endpoint = f"tcp://127.0.0.1:{_free_port()}"
+    proc = subprocess.Popen([sys.executable, "-m", "tvae.serve", f"ckpt={tiny_run['ckpt']}",
+                             f"endpoint={endpoint}"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert "listening on" in proc.stdout.readline()
+        with Client(endpoint, timeout_ms=60_000) as c:
+            c.request({"times": [0.0], "obs": [[0, 1, 0.3]], "pred_times": [0.1]})  # warm
+            c._socket.send(json.dumps({
+                "times": [0.0], "obs": [[0, 1, 0.3]], "n_samples": 100, "samples": True,
+                "pred_times": np.linspace(0, 1, 2000).tolist()}).encode())
+            time.sleep(0.3)  # the request is in hand
+            proc.send_signal(signal.SIGTERM)
+            reply = json.loads(c._socket.recv())
+        assert np.shape(reply["samples"]) == (100, 2000, 3)
+        assert proc.wait(timeout=30) == 0 and "stopped" in proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+        proc.stdout.close()
 
 
 def test_sigterm_stops_the_server_cleanly(tiny_run):
@@ -103,8 +165,6 @@ def test_sigterm_stops_the_server_cleanly(tiny_run):
 def test_a_binary_reply_is_a_json_header_and_raw_arrays(server, query):
     """What a C++ client reads: the header names each array's dtype and shape, the frames
     hold exactly those bytes."""
-    import json
-
     import zmq
 
     times, obs, pred = query

@@ -60,6 +60,42 @@ def test_session_prior_and_bad_observations(predictor, stream):
     assert len(s.times) == 1  # rejected observations were not kept
 
 
+def _edge_start(dt: float, offset: float, step: int) -> float:
+    """A start time t0 for which t0 + offset·dt lands, in floats, on grid step `step` (just
+    outside the grid) although it is within half a step of it."""
+    from tvae.grid import grid_index
+
+    for t0 in np.arange(0.0001, 1.0, 0.0001):
+        if grid_index(np.array([t0 + offset * dt]), t0, dt)[0] == step:
+            return float(t0)
+    raise AssertionError("no such start found")
+
+
+def test_a_rejected_observation_leaves_the_session_as_it_was(predictor, stream):
+    """Several observations at once, or a time that rounds to a step outside the grid (at
+    the window's edges, within half a step), are errors, and the session is unchanged."""
+    times, obs = stream
+    dt, n = predictor.dt, predictor.n_steps
+    s = predictor.session(t_start=times[0])
+    s.observe(times[0], obs[0])
+    pre = s._pre.clone()
+    with pytest.raises(ValueError, match="observe takes one observation"):
+        s.observe(times[1:3], obs[1:3])
+    with pytest.raises(ValueError, match="observe takes one observation"):
+        s.observe(times[1], obs[1:3])
+    for offset, step in ((-0.5, -1), (n - 0.5, n)):
+        t0 = _edge_start(dt, offset, step)
+        edge = predictor.session(t_start=t0)
+        with pytest.raises(ValueError, match="outside the model's window"):
+            edge.observe(t0 + offset * dt, obs[0])
+        assert edge.times == [] and not edge._counts.any()
+        with pytest.raises(ValueError, match="outside the model's window"):  # not dropped
+            predictor.predict(sorted([t0 + offset * dt, t0 + 0.1]), obs[:2], [t0 + 0.5],
+                              t_start=t0)
+    assert len(s.times) == 1 and s._counts.sum() == 1
+    torch.testing.assert_close(s._pre, pre, rtol=0, atol=0)
+
+
 def test_session_of_a_model_without_incremental_layers(predictor, stream):
     """The physics baseline has no first layer to update: the session keeps the observations."""
     physics = Predictor(build_forecaster("physics", predictor.config.data_spec().as_dict()),

@@ -92,6 +92,21 @@ def test_same_generator_same_samples():
     torch.testing.assert_close(s1, s2)
 
 
+@pytest.mark.parametrize("ci", [False, True])
+def test_with_a_generator_a_trajectorys_samples_do_not_depend_on_the_batch(ci):
+    """The Forecaster protocol's common random numbers (validation metrics rely on them): the
+    same trajectory twice in a batch gets the same samples, equal to its samples alone."""
+    net = _net(ci).eval()
+    b = _batch()
+    values, mask = b["inputs"][[2, 0, 2]], b["input_mask"][[2, 0, 2]]
+    batch = net.sample(values, mask, 6, torch.Generator().manual_seed(3))
+    alone = net.sample(values[:1], mask[:1], 6, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(batch[:, 0], batch[:, 2], rtol=0, atol=0)
+    torch.testing.assert_close(batch[:, :1], alone, rtol=1e-5, atol=1e-6)
+    unseeded = net.sample(values, mask, 6)  # without one, every trajectory draws its own
+    assert not torch.allclose(unseeded[:, 0], unseeded[:, 2])
+
+
 def test_noise_var_is_in_data_units():
     net = _net()
     torch.testing.assert_close(net.noise_var, torch.tensor([4.0, 1.0, 0.25]))

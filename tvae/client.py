@@ -45,7 +45,8 @@ class Client:
         fields, with a binary reply's arrays decoded into (writable) numpy arrays."""
         zmq = optional_module("zmq", "serve")
 
-        self._socket.send(message if isinstance(message, bytes) else json.dumps(message).encode())
+        self._socket.send(message if isinstance(message, bytes) else
+                          json.dumps(message, default=_plain).encode())
         try:
             frames = self._socket.recv_multipart()
         except zmq.Again:
@@ -86,3 +87,12 @@ class Client:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _plain(value: Any) -> Any:
+    """numpy scalars (np.int64 samples, a np.float32 time, np.bool_) as the JSON numbers and
+    booleans they are; anything else is not JSON."""
+    if isinstance(value, np.generic) and value.dtype.kind in "biuf":
+        return value.item()
+    raise TypeError(f"a request field of type {type(value).__name__} is not JSON (numbers, "
+                    f"booleans and arrays of numbers are)")

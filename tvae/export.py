@@ -19,6 +19,7 @@ import json
 import sys
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -103,13 +104,20 @@ class OnnxForecaster:
         except Exception as exc:  # onnxruntime raises its own exception types
             raise ValueError(f"{path} is not an ONNX model ({exc})") from None
         meta = self.session.get_modelmeta().custom_metadata_map
-        if json.loads(meta.get("tvae_format", "null")) != FORMAT:
+        if _json(meta.get("tvae_format")) != FORMAT:
             raise ValueError(f"{path} is not a tvae ONNX export (metadata 'tvae_format' is "
                              f"{meta.get('tvae_format')!r}, expected {FORMAT})")
-        self.config = TVAEConfig.from_dict(json.loads(meta["config"]))
+        try:
+            self.config = TVAEConfig.from_dict(_metadata(meta, "config", dict))
+            self.noise_var = np.array(_metadata(meta, "noise_var", list), dtype=np.float64)
+            if self.noise_var.shape != (self.config.dim,):
+                raise ValueError(f"'noise_var' has shape {self.noise_var.shape}, not "
+                                 f"({self.config.dim},)")
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: its tvae metadata is damaged ({exc}); export the "
+                             f"checkpoint again with tvae-export") from None
         self.latent_dim = self.config.latent_dim
         self.anchor = PhysicsAnchor.of(self.config)  # applied by the predictor, in Python
-        self.noise_var = np.array(json.loads(meta["noise_var"]), dtype=np.float64)  # (D,)
 
     def sampler(self, dtype: torch.dtype = torch.float32) -> OnnxForecaster:
         """The sampling path (the graph itself; it runs in float32)."""
@@ -124,6 +132,24 @@ class OnnxForecaster:
                  "eps": np.ascontiguousarray(eps.numpy(), dtype=np.float32)}
         out = torch.from_numpy(self.session.run(["samples"], feeds)[0])  # (S, B, T, D)
         return out if steps is None else out[:, :, torch.from_numpy(steps)]
+
+
+def _json(text: str | None) -> Any:
+    """A metadata entry's JSON value; None where it is missing or not JSON."""
+    try:
+        return None if text is None else json.loads(text)
+    except json.JSONDecodeError:
+        return None
+
+
+def _metadata(meta: dict[str, str], key: str, kind: type) -> Any:
+    """The JSON value of metadata entry `key`, which must be a `kind`; else a ValueError
+    naming the entry."""
+    value = _json(meta.get(key))
+    if not isinstance(value, kind):
+        raise ValueError(f"metadata entry {key!r} is missing or not a JSON {kind.__name__}: "
+                         f"{meta.get(key)!r:.80}")
+    return value
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -69,16 +69,26 @@ class Forecast:
     The moments describe uncertainty about the trajectory itself; `noise_var` (D,) is the
     sensor noise the model learned, and `measurement_cov` the covariance of a future
     *measurement*. Samples are float32 (the network's precision); summaries are float32 too,
-    except where noted.
+    except where noted. `samples` is kept as it is, not copied, and made read-only (the
+    cached summaries must not go stale: do not write to its memory through another view).
     """
 
     def __init__(self, times: np.ndarray, samples: np.ndarray, noise_var: np.ndarray) -> None:
-        if samples.ndim != 3 or samples.shape[1] != len(times) or len(samples) < 2:
-            raise ValueError(f"samples must be (S >= 2, K = {len(times)}, D), got "
-                             f"{samples.shape}")
         self.times = np.array(times, dtype=np.float64)  # a copy: callers may reuse theirs
+        if self.times.ndim != 1 or len(self.times) == 0:
+            raise ValueError(f"times must be a non-empty 1-D array (K,), got shape "
+                             f"{self.times.shape}")
+        k = len(self.times)
+        if not isinstance(samples, np.ndarray) or samples.dtype.kind != "f" or \
+                samples.ndim != 3 or samples.shape[1] != k or len(samples) < 2:
+            raise ValueError(f"samples must be a float array (S >= 2, K = {k}, D), got "
+                             f"{getattr(samples, 'dtype', type(samples).__name__)} of shape "
+                             f"{np.shape(samples)}")
         self.samples = samples
         self.noise_var = np.array(noise_var, dtype=np.float64)
+        if self.noise_var.shape != samples.shape[2:]:
+            raise ValueError(f"noise_var must have one variance per axis "
+                             f"({samples.shape[2]},), got shape {self.noise_var.shape}")
         for arr in (self.times, self.samples, self.noise_var):
             arr.flags.writeable = False  # cached summaries must not go stale
 
@@ -110,43 +120,60 @@ class Forecast:
 
     def quantile(self, q: float | np.ndarray) -> np.ndarray:
         """Empirical per-axis quantile(s) of the samples: (K, D), or (Q, K, D) for Q levels."""
-        q_arr = np.asarray(q, dtype=np.float64)
-        if not np.all((q_arr >= 0) & (q_arr <= 1)):
-            raise ValueError(f"quantile levels must lie in [0, 1], got {q!r}")
-        return np.quantile(self.samples, q_arr, axis=0)
+        q_arr = np.asarray(q)
+        if q_arr.dtype.kind not in "iuf" or not np.all((q_arr >= 0) & (q_arr <= 1)):
+            raise ValueError(f"quantile levels must be numbers in [0, 1], got {q!r}")
+        return np.quantile(self.samples, q_arr.astype(np.float64), axis=0).astype(np.float32)
 
     def interval(self, level: float) -> tuple[np.ndarray, np.ndarray]:
         """Central interval holding `level` of the samples per axis: (low, high), each (K, D)."""
-        if not 0 < level < 1:
-            raise ValueError(f"interval level must lie in (0, 1), got {level!r}")
+        if not _is_real(level) or not 0 < level < 1:
+            raise ValueError(f"interval level must be one number in (0, 1), got {level!r}")
         low, high = self.quantile([(1 - level) / 2, (1 + level) / 2])
         return low, high
 
     def crossing(self, axis: int | str, value: float, direction: int | None = None) -> Crossing:
         """First crossing of the plane `position[axis] = value` by each sample.
 
-        A sample crosses between times k and k+1 when it is strictly on the near side at k and
-        on or beyond the plane at k+1; time and position are linearly interpolated there.
+        A sample crosses between consecutive times (in time order, whatever the order of the
+        forecast's times) when it is strictly on the near side at the first and on or beyond
+        the plane at the next; time and position are linearly interpolated there.
         `direction` +1 / -1 asks for crossings with the coordinate increasing / decreasing;
-        by default it is the direction of travel of the mean over the predicted times.
+        by default it is the direction of travel of the mean from the first predicted time to
+        the last.
         """
         n, _, dim = self.samples.shape
         a = AXES.index(axis) if isinstance(axis, str) and axis in AXES[:dim] else axis
-        if not isinstance(a, int | np.integer) or not 0 <= a < dim:
+        if isinstance(a, bool) or not isinstance(a, int | np.integer) or not 0 <= a < dim:
             raise ValueError(f"axis must be one of {list(AXES[:dim])} or an index < {dim}, "
                              f"got {axis!r}")
+        if not _is_real(value) or not np.isfinite(value):
+            raise ValueError(f"value must be one finite number (the plane's coordinate), got "
+                             f"{value!r}")
+        t, samples = self.times, self.samples
+        if len(t) > 1 and not (t[1:] >= t[:-1]).all():  # crossings follow time, not the query
+            order = np.argsort(t, kind="stable")
+            t, samples = t[order], samples[:, order]
         if direction is None:
-            direction = 1 if self.mean[-1, a] >= self.mean[0, a] else -1
-        if direction not in (1, -1):
+            mean = self.mean[:, a]
+            direction = 1 if mean[np.argmax(self.times)] >= mean[np.argmin(self.times)] else -1
+        if isinstance(direction, bool) or not isinstance(direction, int | np.integer) or \
+                direction not in (1, -1):
             raise ValueError(f"direction must be +1, -1 or None, got {direction!r}")
-        side = direction * (self.samples[:, :, a].astype(np.float64) - value)  # (S, K)
+        direction = int(direction)
+        side = direction * (samples[:, :, a].astype(np.float64) - value)  # (S, K)
         crosses = (side[:, :-1] < 0) & (side[:, 1:] >= 0)  # (S, K-1)
         times, positions = np.full(n, np.nan), np.full((n, dim), np.nan)
         s = np.flatnonzero(crosses.any(1))
         if len(s):
             k = crosses[s].argmax(1)  # first crossing step of each crossing sample
             frac = side[s, k] / (side[s, k] - side[s, k + 1])  # in (0, 1]
-            times[s] = self.times[k] + frac * (self.times[k + 1] - self.times[k])
-            before, after = self.samples[s, k], self.samples[s, k + 1]  # (n_hit, D)
+            times[s] = t[k] + frac * (t[k + 1] - t[k])
+            before, after = samples[s, k], samples[s, k + 1]  # (n_hit, D)
             positions[s] = before + frac[:, None] * (after - before)
         return Crossing(int(a), float(value), direction, times, positions)
+
+
+def _is_real(x: object) -> bool:
+    """One real number (not a bool, a string or an array)."""
+    return isinstance(x, int | float | np.integer | np.floating) and not isinstance(x, bool)

@@ -34,6 +34,9 @@ if TYPE_CHECKING:
     from tvae.streaming import Session
 
 MAX_DRAWS = 2**16  # n_samples × trajectories per call: bounds memory at ~0.2 GB for T = 216
+# n_samples × prediction times (of all trajectories) per call: the answer's samples, ~0.2 GB
+# for D = 3 (times may repeat, so this is not bounded by the grid)
+MAX_POSITIONS = 2**24
 
 
 class Predictor:
@@ -100,6 +103,12 @@ class Predictor:
         seed: int | None = None,
     ) -> list[Forecast]:
         """Predict many trajectories in one forward pass; arguments are per-trajectory lists."""
+        for name, arg in (("times", times), ("obs", obs), ("pred_times", pred_times),
+                          ("t_start", [] if t_start is None else t_start)):
+            if isinstance(arg, str | bytes) or not hasattr(arg, "__len__") or \
+                    getattr(arg, "ndim", 1) == 0:
+                raise TypeError(f"predict_batch takes {name} as one entry per trajectory (a "
+                                f"list), got {type(arg).__name__}")
         if not (len(times) == len(obs) == len(pred_times)):
             raise ValueError(
                 f"times, obs and pred_times must have one entry per trajectory, got "
@@ -129,6 +138,12 @@ class Predictor:
         """Forecasts for checked queries: sample the needed grid steps, interpolate, check.
         `pre`: a streaming session's TVAE sampler and the first-layer pre-activations it
         computed with it (the rest of the path must be that sampler's too)."""
+        positions = n_samples * sum(len(q.pred_times) for q in queries)
+        if positions > MAX_POSITIONS:
+            raise ValueError(f"n_samples = {n_samples} at {positions // n_samples} prediction "
+                             f"times is {positions} sampled positions, over the limit of "
+                             f"{MAX_POSITIONS} per call: ask for fewer samples or times, or "
+                             f"split the call")
         steps = np.concatenate([np.concatenate([q.step, q.step[q.frac > 0] + 1])
                                 for q in queries])
         values = np.array([q.values for q in queries])  # (B, T, D)

@@ -96,10 +96,15 @@ class QueryChecker:
             t0 = float(t[0])
         else:
             t0_arr = self.as_float_array(t_start, "t_start", where)
-            if t0_arr.ndim != 0 or not np.isfinite(t0_arr):
+            if t0_arr.ndim != 0 or isinstance(t_start, bool | np.bool_) or \
+                    not np.isfinite(t0_arr):
                 raise ValueError(f"{where}t_start must be one finite number, got {t_start!r}")
             t0 = float(t0_arr)
-        if len(t) and (t[0] < t0 - 0.5 * self.dt or t[-1] > t0 + self.horizon + 0.5 * self.dt):
+        # the window is the grid's steps, each holding the times nearest to it: decided by the
+        # steps that the first and last times go to (`grid_index`'s rounding, half to even, in
+        # Python floats), as bounds in seconds could round across them
+        if len(t) and (round((float(t[0]) - t0) / self.dt) < 0 or
+                       round((float(t[-1]) - t0) / self.dt) >= self.n_steps):
             raise ValueError(
                 f"{where}observation times [{t[0]:.4f}, {t[-1]:.4f}] s fall outside the model's "
                 f"window [{t0:.4f}, {t0 + self.horizon:.4f}] s (start + horizon)"
@@ -172,13 +177,15 @@ def as_float_array(value: Any, name: str, where: str = "") -> np.ndarray:
     return arr.astype(np.float64, copy=False)
 
 
-def check_count(name: str, value: Any, minimum: int) -> int:
+def check_count(name: str, value: Any, minimum: int, maximum: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer):
         raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    if value < minimum or (maximum is not None and value > maximum):
+        bounds = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
+        raise ValueError(f"{name} must be {bounds}, got {value}")
     return int(value)
 
 
 def check_seed(seed: Any) -> int | None:
-    return None if seed is None else check_count("seed", seed, minimum=0)
+    """A seed for torch's and numpy's generators: an integer in [0, 2**64 - 1]."""
+    return None if seed is None else check_count("seed", seed, minimum=0, maximum=2**64 - 1)

@@ -3,10 +3,10 @@
     tvae-serve ckpt=best.ckpt                      # tcp://127.0.0.1:5555; or endpoint=...
     tvae.client.Client("tcp://127.0.0.1:5555").predict(times, obs, pred_times)
 
-Request (JSON object): {"schema": 1 (optional), "times": [N], "obs": [N][D] (null or NaN =
-missing), "pred_times": [K], "n_samples": int (default 30), "samples": bool (default false),
-"t_start": float (optional), "seed": int (optional), "encoding": "json" (default) or
-"binary"}.
+Request (one frame, a JSON object): {"schema": 1 (optional), "times": [N], "obs": [N][D] (a
+null row, or null or NaN in a row = missing), "pred_times": [K], "n_samples": int (default
+30), "samples": bool (default false), "t_start": float (optional), "seed": int (optional),
+"encoding": "json" (default) or "binary"}.
 Reply, "json": one frame {"schema": 1, "mean": [K][D], "cov": [K][D][D], "noise_var": [D],
 "samples": [S][K][D] (when asked)}. "binary": a multipart message, first the JSON header
 {"schema": 1, "arrays": [[name, dtype, shape], ...]} (dtype a numpy string such as "<f4"),
@@ -33,12 +33,17 @@ FIELDS = {"schema", "times", "obs", "pred_times", "n_samples", "samples", "t_sta
           "encoding"}
 ENCODINGS = ("json", "binary")
 POLL_MS = 100  # how often the loop looks for a stop signal while idle
+LINGER_MS = 2000  # how long a stopping server waits to deliver the reply in hand
 
 
-def answer(predictor: Predictor, request: bytes) -> list[bytes]:
-    """The reply frames to one raw request; any bad input becomes an error reply naming it."""
+def answer(predictor: Predictor, request: bytes | list[bytes]) -> list[bytes]:
+    """The reply frames to one raw request (its frames); any bad input becomes an error reply
+    naming it."""
     try:
-        msg = json.loads(request)
+        frames = [request] if isinstance(request, bytes) else request
+        if len(frames) != 1:
+            raise ValueError(f"a request is one frame (a JSON object), got {len(frames)}")
+        msg = json.loads(frames[0])
         if not isinstance(msg, dict):
             raise ValueError("a request must be a JSON object")
         unknown = sorted(set(msg) - FIELDS)
@@ -46,7 +51,8 @@ def answer(predictor: Predictor, request: bytes) -> list[bytes]:
         if unknown or missing:
             raise ValueError(f"unknown field(s) {unknown}, missing field(s) {missing}; a "
                              f"request has {sorted(FIELDS)}")
-        if msg.get("schema", SCHEMA) != SCHEMA:
+        schema = msg.get("schema", SCHEMA)
+        if isinstance(schema, bool) or schema != SCHEMA:
             raise ValueError(f"schema {msg['schema']!r} is not supported (this server: "
                              f"{SCHEMA})")
         if not isinstance(msg.get("samples", False), bool):
@@ -54,14 +60,19 @@ def answer(predictor: Predictor, request: bytes) -> list[bytes]:
         if msg.get("encoding", "json") not in ENCODINGS:
             raise ValueError(f"'encoding' must be one of {list(ENCODINGS)}, got "
                              f"{msg['encoding']!r}")
-        obs = np.array(msg["obs"], dtype=np.float64)  # null -> NaN: a missing observation
-        f = predictor.predict(np.array(msg["times"], dtype=np.float64),
+        obs = msg["obs"]
+        if isinstance(obs, list):  # a null row: a missing observation, as a NaN row is
+            obs = [[None] * predictor.dim if row is None else row for row in obs]
+        obs = _numbers("obs", obs)  # null -> NaN: a missing observation
+        f = predictor.predict(_numbers("times", msg["times"]),
                               obs.reshape(-1, predictor.dim) if obs.size == 0 else obs,
-                              np.array(msg["pred_times"], dtype=np.float64),
+                              _numbers("pred_times", msg["pred_times"]),
                               n_samples=msg.get("n_samples", 30), t_start=msg.get("t_start"),
                               seed=msg.get("seed"))
     except (ValueError, TypeError) as exc:  # json.JSONDecodeError is a ValueError
         return [error_reply(str(exc))]
+    except RecursionError:
+        return [error_reply("the request is nested too deeply to parse")]
     arrays = {"mean": f.mean, "cov": f.cov, "noise_var": f.noise_var}
     if msg.get("samples", False):
         arrays["samples"] = f.samples
@@ -73,6 +84,15 @@ def answer(predictor: Predictor, request: bytes) -> list[bytes]:
     return [json.dumps(header).encode(),
             *(np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes()
               for a in arrays.values())]
+
+
+def _numbers(name: str, value: object) -> np.ndarray:
+    """A request's array field as float64 (null: NaN), or an error naming the field."""
+    try:
+        return np.array(value, dtype=np.float64)
+    except (ValueError, TypeError, OverflowError) as exc:
+        raise ValueError(f"'{name}' must be a (nested) list of numbers of one shape: "
+                         f"{exc}") from None
 
 
 def error_reply(message: str) -> bytes:
@@ -88,20 +108,19 @@ def serve(predictor: Predictor, endpoint: str = "tcp://127.0.0.1:5555") -> None:
                 for s in (signal.SIGTERM, signal.SIGINT)}
     context = zmq.Context()
     socket = context.socket(zmq.REP)
-    socket.setsockopt(zmq.LINGER, 0)
     try:
         socket.bind(endpoint)
         print(f"tvae-serve: {predictor.kind} model, listening on {endpoint}", flush=True)
         while not stop:
             if socket.poll(POLL_MS):
-                request = socket.recv()
+                request = socket.recv_multipart()  # all its frames: REP then may reply
                 try:
                     frames = answer(predictor, request)
                 except Exception as exc:  # a bug must not take the server down: say it
                     frames = [error_reply(f"internal error: {exc!r}")]
                 socket.send_multipart(frames)
     finally:
-        socket.close()
+        socket.close(linger=LINGER_MS)  # the last reply still goes out, within LINGER_MS
         context.term()
         for s, handler in previous.items():
             signal.signal(s, handler)

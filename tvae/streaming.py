@@ -45,9 +45,14 @@ class Session:
             self._pre = self._sampler.b_in.clone()[None]  # (1, H): first-layer pre-activations
 
     def observe(self, t: float, xyz: Any) -> None:
-        """Add one observation (D,) at time t, not before the previous one (NaN = missing)."""
+        """Add one observation (D,) at time t, not before the previous one (NaN = missing).
+        A rejected observation leaves the session as it was."""
         checker = self.predictor.checker
-        _, t_arr, y = checker.observations(np.atleast_1d(t), np.atleast_2d(xyz), self.t_start,
+        if np.size(t) != 1 or np.ndim(xyz) > 2 or (np.ndim(xyz) == 2 and len(xyz) != 1):
+            raise ValueError(f"observe takes one observation: a time and a position (D,), got "
+                             f"times of shape {np.shape(t)} and positions of shape "
+                             f"{np.shape(xyz)}")
+        _, t_arr, y = checker.observations(np.reshape(t, 1), np.atleast_2d(xyz), self.t_start,
                                            "")
         t = float(t_arr[0])
         if self.times and t < self.times[-1]:
@@ -57,7 +62,7 @@ class Session:
         self.obs.append(y[0])
         if not np.isfinite(y[0]).all():
             return  # a missing observation changes nothing on the grid
-        step = int(grid_index(t_arr, self.t_start, checker.dt)[0])
+        step = int(grid_index(t_arr, self.t_start, checker.dt)[0])  # in the grid: checked
         old = self._sums[step] / self._counts[step] if self._counts[step] else None
         self._sums[step] += y[0]
         self._counts[step] += 1
@@ -66,11 +71,12 @@ class Session:
 
     def _update(self, step: int, old: np.ndarray | None, new: np.ndarray) -> None:
         """Replace grid step `step`'s term (its mean moved from `old` to `new`, in metres)."""
-        sampler = self._sampler
+        sampler, device = self._sampler, self._pre.device
         with torch.inference_mode():
-            self._pre += sampler.step_term(step, torch.from_numpy(new).float())
+            self._pre += sampler.step_term(step, torch.from_numpy(new).to(device, torch.float32))
             if old is not None:
-                self._pre -= sampler.step_term(step, torch.from_numpy(old).float())
+                self._pre -= sampler.step_term(step,
+                                               torch.from_numpy(old).to(device, torch.float32))
 
     def predict(self, pred_times: Any, n_samples: int = 30, seed: int | None = None) -> Forecast:
         """The forecast from the observations so far, equal to `predictor.predict` on them."""

@@ -196,10 +196,12 @@ class TrajectoryVAE(nn.Module):
         (the first `n_steps` steps only when given).
 
         Encodes the past once, draws S latents and decodes them in one batch; a physics
-        anchor then moves each trajectory's samples to the blended mean.
+        anchor then moves each trajectory's samples to the blended mean. With a generator
+        every trajectory gets the same standard-normal draws (see `Forecaster.sample`).
         """
-        eps = torch.randn((n_samples, len(values), self.latent_dim), generator=generator,
-                          device=values.device)
+        shared = 1 if generator is not None else len(values)
+        eps = torch.randn((n_samples, shared, self.latent_dim), generator=generator,
+                          device=values.device).expand(-1, len(values), -1)
         samples = self.sampler().sample_steps(values, mask.bool(), eps)
         if self.anchor is not None:
             samples = self.anchor.apply(samples, values, mask)
