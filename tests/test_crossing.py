@@ -86,6 +86,8 @@ def test_quantiles_intervals_and_lazy_moments():
         f.quantile(1.5)
     with pytest.raises(ValueError, match="interval level"):
         f.interval(1.0)
+    # the cached summaries are read-only too: cov and std are computed from the mean
+    assert not any(a.flags.writeable for a in (f.mean, f.cov, f.std, f.measurement_cov))
 
 
 def test_unsorted_forecast_times_cross_in_time_order():

@@ -81,6 +81,47 @@ def test_bad_files_and_options(tmp_path, exported):
         main(["ckpt=a", "out=b", "colour=red"])
 
 
+@pytest.mark.parametrize("args, match", [
+    (["ckpt={missing}", "out={out}"], r"^tvae-export: no checkpoint file at "),
+    (["ckpt={ckpt}", "out={out}", "opset=abc"], r"^tvae-export: opset must be an integer"),
+    (["ckpt={ckpt}", "out={out}", "opset=5"], r"^tvae-export: opset must be in \[13, "),
+    (["ckpt={ckpt}", "out={tmp}/x.txt"], r"^tvae-export: out must name a \*\.onnx file"),
+    (["ckpt={ckpt}", "out=/proc/no/x.onnx"], r"^tvae-export: .*/proc/no"),
+])
+def test_export_command_errors_are_one_line(tiny_run, tmp_path, args, match):
+    """Bad arguments end the command with one line naming them, not a traceback (nor the
+    graph torch prints when its exporter lacks an opset)."""
+    values = {"missing": tmp_path / "missing.ckpt", "out": tmp_path / "x.onnx",
+              "ckpt": tiny_run["ckpt"], "tmp": tmp_path}
+    with pytest.raises(SystemExit, match=match) as done:
+        main([a.format(**values) for a in args])
+    assert "\n" not in str(done.value.code)
+
+
+def test_export_command_help(capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["--help"])
+    assert done.value.code == 0 and "tvae-export ckpt=<checkpoint>" in capsys.readouterr().out
+
+
+def test_an_onnx_predictor_copies_and_pickles(exported, query):
+    """As a checkpoint's predictor does: the copy runs its own session of the same model,
+    even once the file is gone, and draws its own unseeded samples."""
+    import copy
+    import pickle
+    import shutil
+
+    moved = exported.with_name("moved.ONNX")  # the suffix in any case
+    shutil.copy(exported, moved)
+    p = tvae.load_predictor(moved)
+    moved.unlink()
+    for clone in (copy.deepcopy(p), pickle.loads(pickle.dumps(p))):
+        assert clone.forecaster.session is not p.forecaster.session
+        np.testing.assert_array_equal(clone.predict(*query, seed=3).samples,
+                                      p.predict(*query, seed=3).samples)
+        assert not np.array_equal(clone.predict(*query).samples, p.predict(*query).samples)
+
+
 @pytest.mark.parametrize("key, value, match", [
     ("tvae_format", "{bad", "is not a tvae ONNX export"),
     ("config", None, "metadata entry 'config' is missing"),

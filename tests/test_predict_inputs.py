@@ -89,8 +89,10 @@ def test_bad_seeds_starts_and_batch_arguments_are_named(predictor, flight):
     with pytest.raises(ValueError, match=r"seed must be in \[0, 18446744073709551615\]"):
         predictor.predict(*args, seed=2**64)
     predictor.predict(*args, seed=2**64 - 1)
-    with pytest.raises(ValueError, match="t_start must be one finite number"):
+    with pytest.raises(TypeError, match="t_start must be numbers, got booleans"):
         predictor.predict(*args, t_start=True)
+    with pytest.raises(TypeError, match="times must be numbers, got booleans"):
+        predictor.predict([True, True], obs[:2], times[10:12])
     for bad in ({"t_start": 0.5}, {"times": times[0]}, {"obs": "abc"}):
         kw = {"times": [args[0]], "obs": [args[1]], "pred_times": [args[2]], **bad}
         with pytest.raises(TypeError, match=f"predict_batch takes {next(iter(bad))} as one "
@@ -105,6 +107,18 @@ def test_float32_epoch_seconds_say_why_they_fail(predictor, flight):
         predictor.predict(epoch, obs[:20], epoch[-1:].astype(np.float64))
     small = times[:20].astype(np.float32)  # float32 is fine where it resolves the grid
     predictor.predict(small, obs[:20], times[20:25])
+
+
+def test_times_too_large_for_float64_to_resolve_the_grid_say_so(predictor, flight):
+    """Past ~1e13 s float64 is coarser than a tenth of a step (5.6e-4 s): the observations
+    would land on wrong steps (the mean moved by 8 cm at 1e13 s, then the sampler failed)."""
+    times, obs = flight
+    predictor.predict(1e12 + times[:20], obs[:20], 1e12 + times[20:25])  # 1.2e-4 s: fine
+    for offset in (1e13, 1e16):
+        with pytest.raises(ValueError, match="too large for float64 to resolve the grid"):
+            predictor.predict(offset + times[:20], obs[:20], offset + times[20:25])
+    with pytest.raises(ValueError, match="too large for float64"):
+        predictor.session(t_start=1e14)
 
 
 def test_epoch_second_queries_are_checked_to_the_grid_not_to_a_second(predictor, flight):

@@ -174,6 +174,39 @@ def test_files_that_are_not_our_checkpoints(tmp_path):
         tvae.load_predictor(weird)
 
 
+@pytest.mark.parametrize("device, match", [
+    ("garbage", "device must be a torch device"), ("meta", "holds no data"),
+    ("cuda:7", "device 'cuda:7' is not available to this torch"),
+])
+def test_bad_devices_are_named_not_blamed_on_the_file(tiny_run, device, match):
+    with pytest.raises(ValueError, match=match) as err:
+        tvae.load_predictor(tiny_run["ckpt"], device=device)
+    assert "checkpoint" not in str(err.value)
+
+
+def test_a_damaged_or_truncated_checkpoint_is_an_error_not_wrong_weights(tiny_run, tmp_path):
+    """torch.load does not verify the archive's checksums: flipped bytes inside a weight
+    tensor would load as other weights and predict nonsense."""
+    raw = bytearray(tiny_run["ckpt"].read_bytes())
+    name = b"data/0"  # the first tensor's entry: its bytes follow the local header
+    start = raw.index(name) + len(name) + 64
+    raw[start:start + 16] = bytes(b ^ 0xFF for b in raw[start:start + 16])
+    damaged = tmp_path / "damaged.ckpt"
+    damaged.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match=r"damaged\.ckpt is damaged: its entry .* does not "
+                                         r"match the checksum"):
+        tvae.load_predictor(damaged)
+    truncated = tmp_path / "truncated.ckpt"
+    truncated.write_bytes(tiny_run["ckpt"].read_bytes()[:5000])
+    with pytest.raises(ValueError, match="not a whole torch archive"):
+        tvae.load_predictor(truncated)
+    pickled = tmp_path / "module.ckpt"  # a whole pickled object, refused by weights_only
+    torch.save(torch.nn.Linear(2, 2), pickled)
+    with pytest.raises(ValueError, match="not a tvae checkpoint") as err:
+        tvae.load_predictor(pickled)
+    assert "weights_only=False" not in str(err.value)  # not the advice to unpickle it anyway
+
+
 def test_bfloat16_rounds_the_decoder_but_stays_the_same_model(tiny_run, predictor, flight):
     """bfloat16 keeps 8 significant bits (relative rounding 2^-9 = 0.2 % per value); through
     the decoder's per-sample layers the outputs move by well under 1 % of the data's spread

@@ -183,6 +183,44 @@ def test_a_binary_reply_is_a_json_header_and_raw_arrays(server, query):
             * int(np.prod(shape))
 
 
+@pytest.mark.parametrize("args, match", [
+    (["threads=0"], "threads must be >= 1"),
+    (["threads=two"], "threads must be an integer"),
+    (["dtype=float16"], "dtype must be one of"),
+    (["endpoint=tcp://127.0.0.1:99999"], "a TCP port is 1-65535"),
+    (["endpoint=garbage"], "cannot listen on endpoint 'garbage'"),
+])
+def test_serve_command_errors_are_one_line(tiny_run, args, match):
+    from tvae.serve import main
+
+    with pytest.raises(SystemExit, match=f"^tvae-serve: .*{match}") as done:
+        main([f"ckpt={tiny_run['ckpt']}", *args])
+    assert "\n" not in str(done.value.code)
+
+
+def test_a_port_in_use_is_named_and_a_wildcard_port_is_printed(tiny_run):
+    from tvae.serve import main
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(SystemExit, match=f"cannot listen on endpoint .*:{port}.* in use"):
+            main([f"ckpt={tiny_run['ckpt']}", f"endpoint=tcp://127.0.0.1:{port}"])
+    proc = subprocess.Popen([sys.executable, "-m", "tvae.serve", f"ckpt={tiny_run['ckpt']}",
+                             "endpoint=tcp://127.0.0.1:*"], stdout=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        endpoint = re.search(r"listening on (tcp://127\.0\.0\.1:\d+)", line).group(1)
+        with Client(endpoint) as c:
+            assert c.request({"times": [0.0], "obs": [[0, 1, 0.3]], "pred_times": [0.1]}
+                             )["mean"]
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+        proc.stdout.close()
+
+
 def test_a_client_without_a_server_times_out():
     with Client(f"tcp://127.0.0.1:{_free_port()}", timeout_ms=200) as c, \
             pytest.raises(TimeoutError, match="no reply"):

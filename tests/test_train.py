@@ -114,6 +114,12 @@ def test_bad_config_values_fail_early_with_the_name(make_cfg):
         train(make_cfg(*TINY, "+model.config.latent_size=8"))
     with pytest.raises(ValueError, match="missing_rate"):
         train(make_cfg(*TINY, "data.missing_rate=1.5"))
+    for bad in ("0", "-2", "abc", "2.5"):  # 0 would test an untrained model and pass
+        with pytest.raises(ValueError, match=r"trainer.max_epochs must be an integer >= 1, or "
+                                             r"-1 for no limit"):
+            train(make_cfg(*TINY, f"trainer.max_epochs={bad}"))
+    with pytest.raises(ValueError, match="seed must be an integer, got 'abc'"):
+        train(make_cfg(*TINY, "seed=abc"))
 
 
 def test_validation_that_cannot_score_the_future_is_an_error(make_cfg):

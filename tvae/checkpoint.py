@@ -8,6 +8,7 @@ with `torch.load(weights_only=True)`: no pickle of arbitrary objects, no Hydra, 
 
 from __future__ import annotations
 
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -25,10 +26,13 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint file at {path}")
+    _check_archive(path)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for foreign files
-        raise ValueError(f"{path} is not a tvae checkpoint (torch.load failed: {exc})") from None
+        message = str(exc).split("\n")[0]  # not torch's advice to unpickle it unchecked
+        raise ValueError(f"{path} is not a tvae checkpoint (torch.load failed: "
+                         f"{message})") from None
     if not isinstance(ckpt, dict) or FORMAT_KEY not in ckpt:
         raise ValueError(f"{path} is not a tvae checkpoint (no '{FORMAT_KEY}' entry)")
     fmt = ckpt[FORMAT_KEY]
@@ -43,6 +47,22 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
         raise ValueError(f"{path}: tvae checkpoint without a model config, or of unknown "
                          f"model kind {fmt.get('kind')!r} (known: {', '.join(KINDS)})")
     return ckpt
+
+
+def _check_archive(path: Path) -> None:
+    """A checkpoint is torch's zip archive, whose entries carry CRC-32 checksums that
+    torch.load does not verify: a damaged copy (bit flips, a truncated transfer) would load
+    as wrong weights. Checked here in one pass over the file (~30 ms for the default TVAE)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        raise ValueError(f"{path} is not a tvae checkpoint: not a whole torch archive ({exc}); "
+                         f"an ONNX export loads from a file named *.onnx") from None
+    if bad is not None:
+        raise ValueError(f"{path} is damaged: its entry {bad!r} does not match the checksum "
+                         f"stored with it (a corrupted copy or an interrupted transfer); copy "
+                         f"the checkpoint again")
 
 
 def check_resumable(path: str | Path, ckpt: Mapping[str, Any],

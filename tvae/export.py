@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from tvae.anchor import PhysicsAnchor
-from tvae.cli import parse_args
+from tvae.cli import clean_errors, int_arg, parse_args
 from tvae.extras import optional_module
 from tvae.nets.tvae import TrajectoryVAE, TVAEConfig
 
@@ -38,6 +38,16 @@ SIGNATURE = ("values (B, T, D) float32 metres, zero where unobserved; mask (B, T
              "at times t_start + dt * (0 .. T-1); several observations on one step are averaged; "
              "with anchor_given in config (a physics-anchored TVAE) the graph is the TVAE alone: "
              "blend its sample mean with the ball model's forecast as tvae.anchor describes")
+
+
+MIN_OPSET = 13
+
+
+def _highest_opset() -> int:
+    """The highest opset of this torch's TorchScript exporter (20 in torch 2.13)."""
+    from torch.onnx import _constants
+
+    return int(getattr(_constants, "ONNX_TORCHSCRIPT_EXPORTER_MAX_OPSET", 20))
 
 
 class _SamplingPath(nn.Module):
@@ -65,15 +75,29 @@ def export_onnx(ckpt: str | Path, out: str | Path, opset: int = 17) -> Path:
     example = (torch.zeros(1, cfg.n_steps, cfg.dim), torch.ones(1, cfg.n_steps),
                torch.zeros(2, 1, cfg.latent_dim))
     out = Path(out)
+    if out.suffix.lower() != ".onnx":  # what `load_predictor` tells an export by
+        raise ValueError(f"out must name a *.onnx file, got {str(out)!r}")
+    highest = _highest_opset()
+    if not MIN_OPSET <= opset <= highest:  # checked here: torch's error prints the graph
+        raise ValueError(f"opset must be in [{MIN_OPSET}, {highest}] (the graph needs "
+                         f"Unflatten, from opset 13; torch {torch.__version__}'s exporter "
+                         f"goes to {highest}), got {opset}")
     out.parent.mkdir(parents=True, exist_ok=True)
     with warnings.catch_warnings():  # the TorchScript exporter is chosen on purpose: it
         warnings.filterwarnings("ignore", "You are using the legacy TorchScript")  # needs no
-        torch.onnx.export(  # onnxscript and exports this plain feed-forward graph exactly
-            _SamplingPath(net).eval(), example, str(out), dynamo=False, opset_version=opset,
-            input_names=["values", "mask", "eps"], output_names=["samples"],
-            dynamic_axes={"values": {0: "B"}, "mask": {0: "B"}, "eps": {0: "S", 1: "B"},
-                          "samples": {0: "S", 1: "B"}},
-        )
+        try:  # onnxscript and exports this plain feed-forward graph exactly
+            torch.onnx.export(
+                _SamplingPath(net).eval(), example, str(out), dynamo=False,
+                opset_version=opset, input_names=["values", "mask", "eps"],
+                output_names=["samples"],
+                dynamic_axes={"values": {0: "B"}, "mask": {0: "B"}, "eps": {0: "S", 1: "B"},
+                              "samples": {0: "S", 1: "B"}},
+            )
+        except OSError:
+            raise
+        except Exception as exc:  # the exporter's own types, e.g. for an opset it lacks
+            raise ValueError(f"the ONNX export with opset {opset} failed: "
+                             f"{str(exc).strip().splitlines()[0]}") from None
     model = onnx.load(str(out))
     meta = {"tvae_format": FORMAT, "config": cfg.to_dict(), "n_steps": cfg.n_steps,
             "dim": cfg.dim, "dt": cfg.dt, "latent_dim": cfg.latent_dim, "loc": list(cfg.loc),
@@ -92,14 +116,26 @@ class OnnxForecaster:
     min_observations = 0
 
     def __init__(self, path: str | Path, threads: int = 1) -> None:
-        ort = optional_module("onnxruntime", "onnx")
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"no ONNX model at {path}")
+        self._load(path, path.read_bytes(), threads)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Copies and pickles carry the model's bytes (a session cannot be pickled) and
+        start their own session from them."""
+        return {"path": self.path, "model": self._model, "threads": self.threads}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self._load(state["path"], state["model"], state["threads"])
+
+    def _load(self, path: Path, model: bytes, threads: int) -> None:
+        ort = optional_module("onnxruntime", "onnx")
+        self.path, self._model, self.threads = path, model, threads
         options = ort.SessionOptions()
         options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
         try:
-            self.session = ort.InferenceSession(str(path), options,
+            self.session = ort.InferenceSession(model, options,
                                                 providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own exception types
             raise ValueError(f"{path} is not an ONNX model ({exc})") from None
@@ -153,8 +189,11 @@ def _metadata(meta: dict[str, str], key: str, kind: type) -> Any:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = parse_args(sys.argv[1:] if argv is None else argv, ("ckpt", "out"), {"opset": "17"})
-    out = export_onnx(args["ckpt"], args["out"], int(args["opset"]))
+    args = parse_args(sys.argv[1:] if argv is None else argv, ("ckpt", "out"), {"opset": "17"},
+                      __doc__.split("\n\n")[0] + "\n\n    tvae-export ckpt=<checkpoint> "
+                      "out=<file>.onnx [opset=17]")
+    with clean_errors("tvae-export"):
+        out = export_onnx(args["ckpt"], args["out"], int_arg(args, "opset", 1))
     print(f"wrote {out}")
 
 

@@ -90,7 +90,7 @@ class Forecast:
             raise ValueError(f"noise_var must have one variance per axis "
                              f"({samples.shape[2]},), got shape {self.noise_var.shape}")
         for arr in (self.times, self.samples, self.noise_var):
-            arr.flags.writeable = False  # cached summaries must not go stale
+            _frozen(arr)  # cached summaries must not go stale
 
     def __repr__(self) -> str:
         s, k, d = self.samples.shape
@@ -100,23 +100,23 @@ class Forecast:
     @cached_property
     def mean(self) -> np.ndarray:
         """(K, D) sample mean."""
-        return self.samples.mean(0)
+        return _frozen(self.samples.mean(0))
 
     @cached_property
     def cov(self) -> np.ndarray:
         """(K, D, D) sample covariance (S - 1 in the denominator), one batched product."""
         centred = (self.samples - self.mean).transpose(1, 0, 2)  # (K, S, D)
-        return centred.transpose(0, 2, 1) @ centred / (len(self.samples) - 1)
+        return _frozen(centred.transpose(0, 2, 1) @ centred / (len(self.samples) - 1))
 
     @cached_property
     def std(self) -> np.ndarray:
         """(K, D) per-axis standard deviation of the trajectory."""
-        return np.sqrt(np.diagonal(self.cov, axis1=1, axis2=2))
+        return _frozen(np.sqrt(np.diagonal(self.cov, axis1=1, axis2=2)))
 
     @cached_property
     def measurement_cov(self) -> np.ndarray:
         """(K, D, D) float64 covariance of a future measurement: cov + diag(noise_var)."""
-        return self.cov + np.diag(self.noise_var)
+        return _frozen(self.cov + np.diag(self.noise_var))
 
     def quantile(self, q: float | np.ndarray) -> np.ndarray:
         """Empirical per-axis quantile(s) of the samples: (K, D), or (Q, K, D) for Q levels."""
@@ -172,6 +172,12 @@ class Forecast:
             before, after = samples[s, k], samples[s, k + 1]  # (n_hit, D)
             positions[s] = before + frac[:, None] * (after - before)
         return Crossing(int(a), float(value), direction, times, positions)
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """A cached summary, read-only: the later ones are computed from it."""
+    a.flags.writeable = False
+    return a
 
 
 def _is_real(x: object) -> bool:

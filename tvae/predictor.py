@@ -248,10 +248,11 @@ def load_predictor(
     """
     if dtype not in _COMPUTE_DTYPES:
         raise ValueError(f"dtype must be one of {sorted(_COMPUTE_DTYPES)}, got {dtype!r}")
-    if Path(path).suffix == ".onnx":
+    device = check_device(device)
+    if Path(path).suffix.lower() == ".onnx":
         from tvae.export import OnnxForecaster
 
-        if dtype != "float32" or torch.device(device).type != "cpu":
+        if dtype != "float32" or device.type != "cpu":
             raise ValueError(f"an ONNX model runs in float32 on the CPU, not {dtype} on "
                              f"{device}")
         return Predictor(OnnxForecaster(path), "tvae")
@@ -265,6 +266,26 @@ def load_predictor(
                                _COMPUTE_DTYPES[dtype])
     except (KeyError, RuntimeError, TypeError, ValueError) as exc:
         raise ValueError(f"{path}: checkpoint does not match its {kind} model: {exc}") from None
+
+
+def check_device(device: Any) -> torch.device:
+    """A device that this torch has and that holds data (not "meta"), else a ValueError."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"device must be a torch device such as 'cpu' or 'cuda:0', got "
+                         f"{device!r} ({str(exc).splitlines()[0]})") from None
+    if dev.type == "meta":
+        raise ValueError("device 'meta' holds no data to predict with: use 'cpu' or an "
+                         "accelerator")
+    if dev.type != "cpu":
+        backend = getattr(torch, dev.type, None)
+        count = backend.device_count() if hasattr(backend, "device_count") else 0
+        if not getattr(backend, "is_available", lambda: False)() or \
+                (dev.index or 0) >= count:
+            raise ValueError(f"device {str(dev)!r} is not available to this torch "
+                             f"({torch.__version__}): {count} {dev.type} device(s) found")
+    return dev
 
 
 def build_predictor(kind: str, config: dict[str, Any], state: dict[str, torch.Tensor],

@@ -7,6 +7,7 @@ and, for observations, the row.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
@@ -96,10 +97,15 @@ class QueryChecker:
             t0 = float(t[0])
         else:
             t0_arr = self.as_float_array(t_start, "t_start", where)
-            if t0_arr.ndim != 0 or isinstance(t_start, bool | np.bool_) or \
-                    not np.isfinite(t0_arr):
+            if t0_arr.ndim != 0 or not np.isfinite(t0_arr):
                 raise ValueError(f"{where}t_start must be one finite number, got {t_start!r}")
             t0 = float(t0_arr)
+        resolution = math.ulp(abs(t0) + self.horizon)  # of float64 times in the window
+        if resolution > 0.1 * self.dt:
+            raise ValueError(f"{where}times around {t0:.4g} s are too large for float64 to "
+                             f"resolve the grid: its resolution there is {resolution:.3g} s, "
+                             f"coarser than a tenth of the grid step {self.dt:.4g} s; pass "
+                             f"times relative to the flight's start")
         # the window is the grid's steps, each holding the times nearest to it: decided by the
         # steps that the first and last times go to (`grid_index`'s rounding, half to even, in
         # Python floats), as bounds in seconds could round across them
@@ -146,7 +152,7 @@ class QueryChecker:
     def as_float_array(self, value: Any, name: str, where: str) -> np.ndarray:
         """A time array as float64; low-precision floats that cannot resolve the grid step at
         these magnitudes (float32 epoch seconds: 128 s apart) are an error that says so."""
-        arr = np.asarray(value)
+        arr = _array(value, name, where)
         if arr.dtype.kind == "f" and arr.dtype.itemsize < 8 and arr.size:
             finite = np.abs(arr[np.isfinite(arr)])
             resolution = float(np.spacing(finite.max())) if finite.size else 0.0
@@ -165,9 +171,19 @@ def _all_finite(x: np.ndarray) -> bool:
     return bool(np.isfinite(x.sum())) or bool(np.isfinite(x).all())
 
 
+def _array(value: Any, name: str, where: str) -> np.ndarray:
+    try:
+        return np.asarray(value)
+    except (ValueError, TypeError) as exc:  # e.g. ragged nested lists
+        raise ValueError(f"{where}{name} must be an array of numbers of one shape: "
+                         f"{str(exc).splitlines()[0]}") from None
+
+
 def as_float_array(value: Any, name: str, where: str = "") -> np.ndarray:
-    arr = np.asarray(value)
-    if arr.dtype.kind not in "biuf":  # bool, integers, floats
+    arr = _array(value, name, where)
+    if arr.dtype.kind not in "iuf":  # integers, floats
+        if arr.dtype.kind == "b":
+            raise TypeError(f"{where}{name} must be numbers, got booleans")
         if arr.dtype.kind == "c":
             raise TypeError(f"{where}{name} must be real, got complex values")
         if arr.dtype.kind in "mM":

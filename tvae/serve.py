@@ -21,10 +21,11 @@ from __future__ import annotations
 import json
 import signal
 import sys
+from typing import Any
 
 import numpy as np
 
-from tvae.cli import parse_args
+from tvae.cli import clean_errors, int_arg, parse_args
 from tvae.client import SCHEMA
 from tvae.extras import optional_module
 from tvae.predictor import Predictor, load_predictor
@@ -109,8 +110,9 @@ def serve(predictor: Predictor, endpoint: str = "tcp://127.0.0.1:5555") -> None:
     context = zmq.Context()
     socket = context.socket(zmq.REP)
     try:
-        socket.bind(endpoint)
-        print(f"tvae-serve: {predictor.kind} model, listening on {endpoint}", flush=True)
+        _bind(socket, endpoint)
+        bound = socket.getsockopt_string(zmq.LAST_ENDPOINT)  # a wildcard port resolved
+        print(f"tvae-serve: {predictor.kind} model, listening on {bound}", flush=True)
         while not stop:
             if socket.poll(POLL_MS):
                 request = socket.recv_multipart()  # all its frames: REP then may reply
@@ -127,13 +129,32 @@ def serve(predictor: Predictor, endpoint: str = "tcp://127.0.0.1:5555") -> None:
     print("tvae-serve: stopped", flush=True)
 
 
+def _bind(socket: Any, endpoint: str) -> None:
+    """Bind, or a ValueError naming the endpoint (ZeroMQ wraps a TCP port past 65535 around
+    to another port instead of refusing it)."""
+    zmq = optional_module("zmq", "serve")
+    port = endpoint.rpartition(":")[2]
+    if endpoint.startswith("tcp://") and port.isdigit() and not 0 < int(port) < 65536:
+        raise ValueError(f"endpoint {endpoint!r}: a TCP port is 1-65535 (or * for any free "
+                         f"one)")
+    try:
+        socket.bind(endpoint)
+    except zmq.ZMQError as exc:
+        raise ValueError(f"cannot listen on endpoint {endpoint!r}: {exc} (an endpoint is "
+                         f"e.g. tcp://127.0.0.1:5555; is the port already in use?)") from None
+
+
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(sys.argv[1:] if argv is None else argv, ("ckpt",),
-                      {"endpoint": "tcp://127.0.0.1:5555", "dtype": "float32", "threads": "1"})
+                      {"endpoint": "tcp://127.0.0.1:5555", "dtype": "float32", "threads": "1"},
+                      __doc__.split("\n\n")[0] + "\n\n    tvae-serve ckpt=<checkpoint or "
+                      ".onnx> [endpoint=tcp://127.0.0.1:5555] [dtype=float32|bfloat16] "
+                      "[threads=1]")
     import torch
 
-    torch.set_num_threads(int(args["threads"]))
-    serve(load_predictor(args["ckpt"], dtype=args["dtype"]), args["endpoint"])
+    with clean_errors("tvae-serve"):
+        torch.set_num_threads(int_arg(args, "threads", 1))  # torch's (ONNX Runtime: 1)
+        serve(load_predictor(args["ckpt"], dtype=args["dtype"]), args["endpoint"])
 
 
 if __name__ == "__main__":

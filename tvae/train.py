@@ -49,6 +49,7 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
     """`train`, also telling where the run and its best checkpoint are; `extra_callbacks` join
     the configured ones (a sweep trial's pruning)."""
     silence_benign_warnings()
+    check_run_config(cfg)
     L.seed_everything(cfg.seed, workers=True)
     datamodule: FlightData = instantiate(cfg, "data")
     datamodule.setup("fit")
@@ -85,7 +86,8 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
             record.log_load_summary(load_summary)
 
         if model.trainable:
-            trainer.fit(model, datamodule=datamodule, ckpt_path=ckpt_path)
+            # weights_only: our checkpoints hold plain data only (`tvae.checkpoint`)
+            trainer.fit(model, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True)
         else:  # gradient-free (physics): estimate it, score it, save it
             model.fit_directly(flight_arrays(datamodule, "train"))
             trainer.validate(model, datamodule=datamodule, verbose=False)
@@ -99,8 +101,8 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
             if (cfg.get(step) or {}).get("enabled"):
                 metrics.update(fit(cfg, trainer, model, datamodule, best, record))
         if cfg.get("test"):
-            test_metrics = trainer.test(model, datamodule=datamodule,
-                                        ckpt_path=best or None, verbose=True)
+            test_metrics = trainer.test(model, datamodule=datamodule, ckpt_path=best or None,
+                                        verbose=True, weights_only=True)
             metrics.update(_floats(test_metrics[0] if test_metrics else {}))
             if best and record.logger is not None:
                 _log_prediction_figure(record, best, datamodule, cfg)
@@ -112,6 +114,19 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
         raise
     record.close(ckpt_cb, None)
     return result
+
+
+def check_run_config(cfg: DictConfig) -> None:
+    """The run-level values that would otherwise fail deep inside Lightning, or worse, pass:
+    `trainer.max_epochs=0` trains nothing and tests the untrained model."""
+    seed = cfg.get("seed")
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ValueError(f"seed must be an integer, got {seed!r}")
+    epochs = (cfg.get("trainer") or {}).get("max_epochs")
+    if epochs is not None and (isinstance(epochs, bool) or not isinstance(epochs, int) or
+                               not (epochs >= 1 or epochs == -1)):
+        raise ValueError(f"trainer.max_epochs must be an integer >= 1, or -1 for no limit "
+                         f"(then trainer.max_time ends the run), got {epochs!r}")
 
 
 def _save_fitted(trainer: L.Trainer, ckpt_cb: ModelCheckpoint) -> None:
