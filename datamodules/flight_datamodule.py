@@ -317,9 +317,24 @@ class RealDataModule(FlightDataModule):
         self.ids: dict[str, list[str]] = {}
         self._summary: dict | None = None
 
+    def _check_gaps(self, ids: list[str], flights: list[Flight]) -> None:
+        """A gap without observations longer than the horizon is no flight's (a stray row, a
+        logger's end record): no window holds both sides, and the grid of the whole span
+        would pad every flight to it (a row at t = 1e6 s asked numpy for 31 GiB)."""
+        horizon = self.n_steps * self.dt
+        for i, f in zip(ids, flights, strict=True):
+            gaps = np.diff(f.times)
+            if len(gaps) and gaps.max() > horizon:
+                k = int(np.argmax(gaps))
+                raise ValueError(
+                    f"{self.path}: flight {i!r} has no observation for {gaps[k]:.4g} s (between "
+                    f"t = {f.times[k]:.6g} and {f.times[k + 1]:.6g} s), longer than the horizon "
+                    f"of {horizon:.4g} s: a stray row? Drop it, or split the flight there")
+
     def load_flights(self) -> tuple[list[Flight], list[Flight]]:
         flights, ids, report = load_flights(self.path, **self.read_args)
         report.check_rate(self.rate_hz)
+        self._check_gaps(ids, flights)
         if self.split_file:
             test_ids = _read_split(self.split_file, ids)
         else:

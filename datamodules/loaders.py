@@ -130,6 +130,9 @@ def load_flights(
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no data file at {path}")
+    if isinstance(min_observations, bool) or not isinstance(min_observations, int) or \
+            min_observations < 1:
+        raise ValueError(f"min_observations must be an integer >= 1, got {min_observations!r}")
     scale = time_scale(time_unit)
     report = LoadReport(path, time_unit)
     suffix = path.suffix.lower()
@@ -137,7 +140,11 @@ def load_flights(
         ids, raw = _read_legacy_npz(path, allow_pickle, len(position_columns))
     elif suffix in (".csv", ".parquet"):
         table = _read_csv(path) if suffix == ".csv" else _read_parquet(path)
-        ids, raw = _group(path, table, id_column, time_column, list(position_columns))
+        ids, raw, scattered = _group(path, table, id_column, time_column,
+                                     list(position_columns))
+        if scattered:
+            report.repairs["extra blocks of a flight's rows merged (two flights sharing an "
+                           "id?)"] += scattered
     else:
         raise ValueError(f"{path}: unknown data format {suffix!r} (use .csv, .parquet or .npz)")
     report.rows, report.flights_read = sum(len(t) for t, _ in raw), len(raw)
@@ -186,8 +193,11 @@ def _read_csv(path: Path) -> dict[str, list[str]]:
     if len(header) == 1 and any(d in header[0].strip() for d in _OTHER_DELIMITERS):
         raise ValueError(f"{path}: the delimiter looks wrong: the header reads as one column "
                          f"{header}; the file must be comma-separated")
-    columns: dict[str, list[str]] = {name.strip(): [] for name in header}
-    names = list(columns)
+    names = [name.strip() for name in header]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ValueError(f"{path}: the header names column(s) {twice} more than once")
+    columns: dict[str, list[str]] = {name: [] for name in names}
     for line, row in enumerate(reader, start=2):
         if not row:
             continue
@@ -234,18 +244,32 @@ def _numeric(path: Path, name: str, cells: list) -> np.ndarray:
 def _group(
     path: Path, table: dict[str, list], id_column: str, time_column: str,
     position_columns: list[str],
-) -> tuple[list[str], list[tuple[np.ndarray, np.ndarray]]]:
-    """Rows → (times, positions) per flight id, flights in file order."""
+) -> tuple[list[str], list[tuple[np.ndarray, np.ndarray]], int]:
+    """Rows → (times, positions) per flight id, flights in file order, and how many more
+    blocks of rows there were than flights (a flight's rows apart from each other: merged,
+    and reported, as two flights numbered alike would be)."""
     missing = [c for c in [id_column, time_column, *position_columns] if c not in table]
     if missing:
         raise ValueError(f"{path}: missing columns {missing} (has {list(table)}); set "
                          "data.id_column / data.time_column / data.position_columns")
-    ids = np.asarray([str(v) for v in table[id_column]])
+    ids = np.asarray([str(v).strip() for v in table[id_column]])
     times = _numeric(path, time_column, table[time_column])
     pos = np.stack([_numeric(path, c, table[c]) for c in position_columns], axis=1)
-    order, first = np.unique(ids, return_index=True)
-    order = order[np.argsort(first)]
-    return list(order), [(times[ids == i], pos[ids == i]) for i in order]
+    if (ids == "").any():
+        row = int(np.flatnonzero(ids == "")[0])
+        raise ValueError(f"{path}: data row {row + 1} has no {id_column!r} (every row needs its "
+                         f"flight's id)")
+    # one pass: the rows of each id in file order, the ids in order of first appearance
+    names, first, which = np.unique(ids, return_index=True, return_inverse=True)
+    rank = np.empty(len(names), dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(len(names))
+    which = rank[which]  # (rows,) flight number in order of appearance
+    rows = np.argsort(which, kind="stable")
+    bounds = np.r_[0, np.cumsum(np.bincount(which))]
+    blocks = np.count_nonzero(np.r_[True, ids[1:] != ids[:-1]])
+    flights = [(times[rows[b:e]], pos[rows[b:e]])
+               for b, e in zip(bounds[:-1], bounds[1:], strict=True)]
+    return [str(ids[rows[b]]) for b in bounds[:-1]], flights, blocks - len(names)
 
 
 def _read_legacy_npz(

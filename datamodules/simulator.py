@@ -110,6 +110,9 @@ class BallSimulator:
             _check_range(name, value, low, high, open_low=name in ("rate_hz", "duration"),
                          open_high=name == "drop_rate")
             object.__setattr__(self, name, value)
+        if round(_lower(self.duration) * _lower(self.rate_hz)) < 2:  # the shortest flight
+            raise ValueError(f"duration × rate_hz must give a flight at least 2 frames, got "
+                             f"duration {self.duration} s at rate_hz {self.rate_hz}")
         about = np.asarray(self.reverse_about, dtype=np.float64)
         if about.shape != (2,) or not np.isfinite(about).all():
             raise ValueError(f"reverse_about must be 2 finite numbers (x, y), got "
@@ -241,6 +244,10 @@ def _check_range(name: str, value: Param, low: float, high: float, open_low: boo
 def _draw(value: Param, rng: np.random.Generator, n: int) -> np.ndarray:
     """(n, ...) values drawn per flight from a range; a fixed value as it is (no draw)."""
     return value.draw(rng, n) if isinstance(value, Uniform) else np.asarray(value, np.float64)
+
+
+def _lower(value: Param) -> float:
+    return float(value.low) if isinstance(value, Uniform) else float(value)
 
 
 def _upper(value: Param) -> float:

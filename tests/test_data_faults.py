@@ -251,7 +251,8 @@ def test_the_load_summary_counts_what_was_read_repaired_and_dropped(tmp_path, ca
     s = dm.load_summary()
     assert (s["flights_read"], s["flights_kept"], s["flights_dropped"]) == (11, 10, 1)
     assert (s["rows"], s["rows_kept"], s["flights_repaired"]) == (406, 401, 2)
-    assert s["repairs"] == {"flights sorted by time": 1,
+    assert s["repairs"] == {"extra blocks of a flight's rows merged (two flights sharing an "
+                            "id?)": 2, "flights sorted by time": 1,
                             "flights with too few observations dropped": 1,
                             "repeated time stamps (averaged on the grid)": 1,
                             "rows with a non-finite time dropped": 1}
@@ -294,3 +295,38 @@ def test_a_csv_round_trips_increasing_times_and_finite_positions(tmp_path_factor
     assert ids == ["a"] and not report.repairs
     np.testing.assert_array_equal(f.times, times - times[0])
     np.testing.assert_array_equal(f.positions, pos)
+
+
+def test_stray_rows_far_from_a_flight_are_an_error_naming_it(tmp_path):
+    """One row at t = 1e6 s asked numpy for 31 GiB; a logger's end record 30 s later left
+    95 % of the training windows empty."""
+    for t_stray in ("1000000.0", "31.0"):
+        path = _flights_csv(tmp_path, extra=f"f3,{t_stray},1,2,3\n")
+        with pytest.raises(ValueError, match=rf"flight 'f3' has no observation for .* s "
+                                             rf"\(between t = 0.39 and "
+                                             rf"{re.escape(f'{float(t_stray):g}')} s\), "
+                                             rf"longer than the horizon"):
+            _quiet(_dm(path).setup)
+
+
+def test_loader_input_errors_name_the_problem(tmp_path):
+    dup = tmp_path / "dup.csv"
+    dup.write_text("trajectory,t,x,y,z,x\n0,0.0,1,2,3,9\n0,0.01,1,2,3,9\n")
+    with pytest.raises(ValueError, match=r"the header names column\(s\) \['x'\] more than once"):
+        load_flights(dup)
+    no_id = tmp_path / "no_id.csv"
+    no_id.write_text("trajectory,t,x,y,z\n0,0.0,1,2,3\n ,0.01,1,2,3\n")
+    with pytest.raises(ValueError, match="data row 2 has no 'trajectory'"):
+        load_flights(no_id)
+    with pytest.raises(ValueError, match="min_observations must be an integer >= 1"):
+        load_flights(dup, min_observations=0)
+
+
+def test_grouping_is_linear_and_keeps_each_flights_rows_in_file_order(tmp_path):
+    from datamodules.loaders import _group
+
+    ids = ["b", "a", "b", "c", "a"]
+    table = {"trajectory": ids, "t": ["0", "0", "1", "0", "1"], "x": ["1", "2", "3", "4", "5"]}
+    names, flights, scattered = _group(tmp_path, table, "trajectory", "t", ["x"])
+    assert names == ["b", "a", "c"] and scattered == 2  # 5 blocks of rows for 3 flights
+    assert [f[1][:, 0].tolist() for f in flights] == [[1.0, 3.0], [2.0, 5.0], [4.0]]

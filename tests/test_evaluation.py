@@ -38,16 +38,27 @@ def test_forecast_helper_has_the_asked_moments():
 
 def test_perfect_prediction_has_zero_error():
     truth = np.random.default_rng(0).normal(size=(20, 3))
-    s = ev.score_forecast(_forecast(truth, np.tile(np.eye(3) * 1e-4, (20, 1, 1))), truth)
+    s = ev.score_forecast(_forecast(truth, np.tile(np.eye(3) * 1e-4, (20, 1, 1))), truth,
+                          last_given=-0.01, dt=0.01)
     np.testing.assert_allclose(s.error, 0.0, atol=1e-12)
     np.testing.assert_array_equal(s.step, np.arange(1, 21))
+
+
+def test_steps_ahead_count_grid_steps_not_observations():
+    """Dropped frames (every other one here) or a camera faster than the grid: the horizon
+    curve's step is the time ahead in grid steps, not the observation's index."""
+    f = _forecast(np.zeros((5, 3)), np.tile(np.eye(3), (5, 1, 1)))  # times 0, 0.01, ... 0.04
+    np.testing.assert_array_equal(ev.score_forecast(f, np.zeros((5, 3)), -0.01, 0.005).step,
+                                  [2, 4, 6, 8, 10])
+    np.testing.assert_array_equal(ev.score_forecast(f, np.zeros((5, 3)), 0.0, 0.02).step,
+                                  [1, 1, 1, 2, 2])  # a time on the given's step: the next
 
 
 def test_shifted_mean_gives_the_expected_error_and_likelihood():
     truth = np.zeros((5, 3))
     mean = np.tile([0.03, 0.04, 0.0], (5, 1))
     cov = np.tile(np.diag([0.01, 0.02, 0.03]) ** 2, (5, 1, 1))
-    s = ev.score_forecast(_forecast(mean, cov), truth)
+    s = ev.score_forecast(_forecast(mean, cov), truth, last_given=-0.01, dt=0.01)
     np.testing.assert_allclose(s.error, 0.05)
     var = np.array([0.01, 0.02, 0.03]) ** 2
     expected = -0.5 * (np.sum(np.array([0.03, 0.04, 0]) ** 2 / var)
@@ -62,12 +73,14 @@ def test_samples_from_the_true_gaussian_are_calibrated():
     a = rng.normal(size=(3, 3))
     cov = a @ a.T + np.eye(3) * 0.1
     truth = rng.multivariate_normal(np.zeros(3), cov, size=k)
-    s = ev.score_forecast(_forecast(np.zeros((k, 3)), np.tile(cov, (k, 1, 1))), truth)
+    s = ev.score_forecast(_forecast(np.zeros((k, 3)), np.tile(cov, (k, 1, 1))), truth,
+                          -0.01, 0.01)
     got = ev.coverage(s)
     for name, nominal in ev.NOMINAL.items():
         assert got[name] == pytest.approx(nominal, abs=0.015), name
     # an over-confident model (cov / 4) covers far less
-    s = ev.score_forecast(_forecast(np.zeros((k, 3)), np.tile(cov / 4, (k, 1, 1))), truth)
+    s = ev.score_forecast(_forecast(np.zeros((k, 3)), np.tile(cov / 4, (k, 1, 1))), truth,
+                          -0.01, 0.01)
     assert ev.coverage(s)["axis_1sigma"] < 0.45
 
 

@@ -446,3 +446,10 @@ def test_integrating_no_flights_or_no_steps_gives_no_positions(stride):
     assert out.shape == (0, 20, 3)
     no_steps = BallPhysics().integrate(np.zeros((2, 3)), np.ones((2, 3)), 0, 0.01, stride)
     assert no_steps.shape == (2, 0, 3)
+
+
+def test_a_simulator_whose_shortest_flight_has_under_two_frames_is_an_error():
+    for duration in (0.002, [0.001, 0.5]):
+        with pytest.raises(ValueError, match="duration × rate_hz must give a flight at least "
+                                             "2 frames"):
+            BallSimulator(duration=duration)

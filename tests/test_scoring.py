@@ -87,8 +87,14 @@ def test_bootstrap_intervals_cover_the_true_mean_at_about_the_nominal_rate():
 
 def test_bootstrap_of_a_constant_statistic_is_a_point():
     assert scoring.bootstrap_ci(np.full(10, 3.0), np.full(10, 3.0)) == (1.0, 1.0)
-    with pytest.raises(ValueError, match="at least 2 flights"):
+    with pytest.raises(ValueError, match="at least 2 scored flights"):
         scoring.bootstrap_ci(np.ones(1), np.ones(1))
+    # unscored flights (count 0) are left out, not resampled into 0/0 intervals of NaN
+    sums, counts = np.r_[np.zeros(18), 1.0, 3.0], np.r_[np.zeros(18), 1.0, 1.0]
+    low, high = scoring.bootstrap_ci(sums, counts, n_resamples=200)
+    assert np.isfinite([low, high]).all() and 1.0 <= low <= high <= 3.0
+    assert scoring.bootstrap_ci(sums, counts, n_resamples=200) == \
+        scoring.bootstrap_ci(sums[18:], counts[18:], n_resamples=200)
     with pytest.raises(ValueError, match="confidence level"):
         scoring.bootstrap_ci(np.ones(5), np.ones(5), level=90)
 

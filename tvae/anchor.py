@@ -160,7 +160,7 @@ def fit_anchor(config: dict[str, Any], state: dict[str, Any], train_flights: Fli
             continue
         m_tvae, m_phys, truth = ([] for _ in range(3))
         try:
-            for (_, f_tvae, y), (_, f_phys, _) in zip(
+            for (_, f_tvae, y, _), (_, f_phys, _, _) in zip(
                     metrics.forecast_usable(tvae, queries, n, n_samples, seed),
                     metrics.forecast_usable(physics, queries, n, n_samples, seed), strict=True):
                 m_tvae.append(f_tvae.mean)

@@ -127,6 +127,8 @@ def summarise(evaluation: FlightEvaluation, predictor: Predictor,
         return float(sums.sum() / counts.sum())
 
     def ci(name: str) -> list[float]:
+        if np.count_nonzero(totals[name][1]) < 2:  # one scored flight: no interval
+            return [float("nan"), float("nan")]
         return list(scoring.bootstrap_ci(*totals[name], level, resamples, cfg.seed))
 
     future = metrics.concat([f for f in evaluation.main.future if f is not None])

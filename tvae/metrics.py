@@ -25,15 +25,18 @@ NOMINAL = {"axis_1sigma": 0.6827, "axis_2sigma": 0.9545, "ball_1sigma": 0.1987,
 class FutureScores:
     """Per future observation of every flight, given n observations (ragged → flat arrays)."""
 
-    step: np.ndarray  # (M,) steps ahead of the last given observation, 1 = next
+    step: np.ndarray  # (M,) grid steps ahead of the last given observation, 1 = next
     error: np.ndarray  # (M,) Euclidean error of the mean (data units)
     loglik: np.ndarray  # (M,) log N(y | mean, cov + noise)
     mahalanobis2: np.ndarray  # (M,) squared Mahalanobis distance under cov + noise
     z: np.ndarray  # (M, D) per-axis standardised residuals
 
 
-def score_forecast(forecast: Forecast, truth: np.ndarray, first_step: int = 1) -> FutureScores:
-    """Scores of one forecast against the observed positions `truth` (K, D) at its times."""
+def score_forecast(forecast: Forecast, truth: np.ndarray, last_given: float,
+                   dt: float) -> FutureScores:
+    """Scores of one forecast against the observed positions `truth` (K, D) at its times,
+    each `step` grid steps of `dt` after the last given observation's time `last_given` (a
+    time on that observation's step counts as the next one)."""
     resid = truth - forecast.mean  # (K, D)
     cov = forecast.measurement_cov  # (K, D, D)
     chol = np.linalg.cholesky(cov)
@@ -43,7 +46,7 @@ def score_forecast(forecast: Forecast, truth: np.ndarray, first_step: int = 1) -
     dim = truth.shape[1]
     loglik = -0.5 * (maha2 + logdet + dim * np.log(2 * np.pi))
     z = resid / np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
-    step = first_step + np.arange(len(truth))
+    step = np.maximum(np.rint((forecast.times - last_given) / dt), 1).astype(np.int64)
     return FutureScores(step, np.linalg.norm(resid, axis=1), loglik, maha2, z)
 
 
@@ -84,9 +87,10 @@ def usable_flights(flights: Sequence[tuple[np.ndarray, np.ndarray]], horizon: fl
 def forecast_usable(
     predictor: Predictor, queries: dict[int, tuple[np.ndarray, np.ndarray]], n_given: int,
     n_samples: int, seed: int = 0, batch_size: int = 64,
-) -> Iterator[tuple[int, Forecast, np.ndarray]]:
-    """(index, forecast, observed future) of each flight of `usable_flights`, given its first
-    `n_given` observations, predicted `batch_size` flights at a time."""
+) -> Iterator[tuple[int, Forecast, np.ndarray, float]]:
+    """(index, forecast, observed future, time of the last given observation) of each flight
+    of `usable_flights`, given its first `n_given` observations, predicted `batch_size`
+    flights at a time."""
     order = list(queries)
     for start in range(0, len(order), batch_size):
         chunk = order[start:start + batch_size]
@@ -95,7 +99,7 @@ def forecast_usable(
             [queries[i][0][n_given:] for i in chunk], n_samples=n_samples, seed=seed + start,
             t_start=[queries[i][0][0] for i in chunk])
         for i, forecast in zip(chunk, forecasts, strict=True):
-            yield i, forecast, queries[i][1][n_given:]
+            yield i, forecast, queries[i][1][n_given:], float(queries[i][0][n_given - 1])
 
 
 def forecast_flights(
@@ -119,7 +123,7 @@ def forecast_flights(
     if missing_rate or outlier_rate:
         corrupted = _corrupt(list(queries.values()), n_given, missing_rate, outlier_rate, seed)
         queries = dict(zip(queries, corrupted, strict=True))
-    return concat([score_forecast(f, truth) for _, f, truth in
+    return concat([score_forecast(f, truth, last, predictor.dt) for _, f, truth, last in
                    forecast_usable(predictor, queries, n_given, n_samples, seed, batch_size)])
 
 

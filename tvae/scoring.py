@@ -61,10 +61,12 @@ def central_coverage(z: np.ndarray, levels: Sequence[float] = DEFAULT_LEVELS) ->
 def bootstrap_ci(sums: np.ndarray, counts: np.ndarray, level: float = 0.9,
                  n_resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
     """Interval for the ratio sum(sums) / sum(counts) (per-flight totals (F,)), resampling
-    flights: BCa, or the percentile interval where BCa is undefined (a statistic that is the
-    same on every resample)."""
-    return _bootstrap((np.asarray(sums, float), np.asarray(counts, float)), _ratio, level,
-                      n_resamples, seed)
+    the scored flights (count > 0; the others add nothing to the ratio, and a resample of
+    them only would be 0/0): BCa, or the percentile interval where BCa is undefined (a
+    statistic that is the same on every resample)."""
+    sums, counts = np.asarray(sums, float), np.asarray(counts, float)
+    scored = counts > 0
+    return _bootstrap((sums[scored], counts[scored]), _ratio, level, n_resamples, seed)
 
 
 def paired_ratio_ci(a: Totals, b: Totals, level: float = 0.9, n_resamples: int = 2000,
@@ -74,8 +76,10 @@ def paired_ratio_ci(a: Totals, b: Totals, level: float = 0.9, n_resamples: int =
     data = tuple(np.asarray(x, float) for x in (*a, *b))
     if len({len(x) for x in data}) != 1:
         raise ValueError("a paired comparison needs both models scored on the same flights")
-    return _bootstrap(data, lambda sa, ca, sb, cb, axis: _ratio(sa, ca, axis)
-                      / _ratio(sb, cb, axis), level, n_resamples, seed)
+    scored = (data[1] > 0) & (data[3] > 0)  # flights both models scored (see bootstrap_ci)
+    return _bootstrap(tuple(x[scored] for x in data),
+                      lambda sa, ca, sb, cb, axis: _ratio(sa, ca, axis) / _ratio(sb, cb, axis),
+                      level, n_resamples, seed)
 
 
 def _ratio(sums: np.ndarray, counts: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -87,7 +91,8 @@ def _bootstrap(data: tuple[np.ndarray, ...], statistic: Callable[..., np.ndarray
     if not 0 < level < 1:
         raise ValueError(f"the confidence level must be in (0, 1), got {level}")
     if len(data[0]) < 2:
-        raise ValueError(f"bootstrapping needs at least 2 flights, got {len(data[0])}")
+        raise ValueError(f"bootstrapping needs at least 2 scored flights, got "
+                         f"{len(data[0])}")
     for method in ("BCa", "percentile"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # scipy warns where BCa is undefined; we fall back
@@ -156,10 +161,10 @@ def score_flights(predictor: Predictor, flights: Sequence[tuple[np.ndarray, np.n
     finite observations and score it, per flight."""
     queries = metrics.usable_flights(flights, predictor.horizon, n_given)
     out = FlightScores.empty(n_given, len(flights))
-    for i, f, truth in metrics.forecast_usable(predictor, queries, n_given, n_samples, seed,
-                                               batch_size):
+    for i, f, truth, last in metrics.forecast_usable(predictor, queries, n_given, n_samples,
+                                                     seed, batch_size):
         draws = measurement_samples(f.samples, f.noise_var, np.random.default_rng([seed, i]))
-        out.future[i] = score_forecast(f, truth)
+        out.future[i] = score_forecast(f, truth, last, predictor.dt)
         out.energy[i], out.crps[i] = energy_score(draws, truth), crps(draws, truth)
     return out
 

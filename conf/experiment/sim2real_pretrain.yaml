@@ -1,7 +1,8 @@
 # @package _global_
 # Pre-training for the MPI recordings (step 1 of `make sim2real`): TVAE on domain-randomised
 # simulated flights shaped like the recordings — their grid (100 Hz, T = 1.2 s), launch
-# positions and velocities (fitted to the recordings' first 8 observations; spreads widened),
+# positions and velocities (fitted to all 158 recordings' first 8 observations, test flights
+# included; spreads widened),
 # the table height the physics fit finds on the real training flights (`make sim2real` passes
 # it), spin, drag, bounce, noise and dropped frames drawn per flight (data=sim_random) — and
 # the augmentation of experiment=real_mpi. experiment=sim2real then fine-tunes it.
