@@ -206,3 +206,24 @@ def test_a_fitted_model_has_no_training_to_resume(make_cfg, tmp_path):
     (tmp_path / "any.ckpt").write_bytes(b"")
     with pytest.raises(ValueError, match="physics model is fitted in one go"):
         train(make_cfg(*TINY, "model=physics", f"ckpt_path={tmp_path}/any.ckpt"))
+
+
+def test_last_ckpt_is_the_last_epoch_even_when_it_is_not_the_best(make_cfg, tmp_path):
+    """Lightning 2.6 rewrites last.ckpt only on epochs that saved a best one; monitoring the
+    epoch number (mode min) nothing improves after the first epoch, and a resume must still
+    start after the last one (not repeat and log twice every epoch of a plateau).
+    Checkpoints are readable by others as the umask allows, not mkstemp's 0600."""
+    import os
+
+    cfg = make_cfg(*TINY, "logger=none", "test=false", "trainer.max_epochs=3",
+                   "callbacks.model_checkpoint.monitor=epoch",
+                   "callbacks.early_stopping.monitor=val/loss",
+                   "callbacks.early_stopping.patience=10")
+    train(cfg)
+    folder = Path(cfg.paths.output_dir) / "checkpoints"
+    last = torch.load(folder / "last.ckpt", weights_only=True)
+    best = torch.load(folder / "best.ckpt", weights_only=True)
+    assert last["epoch"] == 2 and best["epoch"] == 0  # epochs counted from 0
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (folder / "last.ckpt").stat().st_mode & 0o777 == 0o666 & ~umask

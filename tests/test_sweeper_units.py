@@ -93,6 +93,22 @@ def test_draws_follow_seed_and_trial_number_so_no_rerun_or_other_worker_replays(
     assert draws("again", [_sweeper(), _sweeper()]) == shared[:2]  # reproducible
 
 
+def test_a_trial_whose_draw_fails_is_failed_not_left_running(tmp_path):
+    """A changed choice() list on a resumed study, or a bad sampler option, fails after the
+    trial exists: it must end FAIL (it has no heartbeat, so nothing else would end it)."""
+    storage = StudyConfig("s", f"sqlite:///{tmp_path}/optuna.db").open_storage()
+    study = optuna.create_study(study_name="s", storage=storage)
+    _sweeper()._ask(study, storage, SearchSpace.parse({"a": "choice(1, 2)"}, []))
+    study.tell(0, 1.0)
+    with pytest.raises(ValueError, match="another search space than this sweep's"):
+        _sweeper()._ask(study, storage, SearchSpace.parse({"a": "choice(1, 2, 3)"}, []))
+    bad = _sweeper(sampler={"_target_": "optuna.samplers.RandomSampler", "n_startup_trials": 5})
+    with pytest.raises(Exception, match="n_startup_trials"):
+        bad._ask(study, storage, SearchSpace.parse({"a": "choice(1, 2)"}, []))
+    assert [t.state for t in study.trials] == [TrialState.COMPLETE, TrialState.FAIL,
+                                               TrialState.FAIL]
+
+
 def _study_with(directions: list[str], trials: list[dict]) -> optuna.Study:
     study = optuna.create_study(study_name="demo", directions=directions)
     dist = {"a": CategoricalDistribution([1, 2, 3, 4])}
@@ -192,3 +208,28 @@ def test_a_stale_trial_ends_its_mlflow_run_and_is_queued_again(tmp_path, tiny_ru
     assert retry.state == TrialState.WAITING and retry.params == dead.params
     run = client.get_run(run_id)
     assert run.info.status == "FAILED" and run.data.tags["sweep_state"] == "failed"
+
+
+def test_a_stale_trial_whose_run_is_in_another_store_is_still_queued_again(tmp_path):
+    """Workers on other machines log to their own MLflow stores: ending the dead trial's run
+    fails here, and must not crash this worker or lose the retry."""
+    config = StudyConfig("s", f"sqlite:///{tmp_path}/optuna.db", heartbeat_interval=1,
+                         grace_period=2, max_retries=1,
+                         tracking_uri=f"sqlite:///{tmp_path}/other_mlflow.db")
+    storage = config.open_storage()
+    study = optuna.create_study(study_name="s", storage=storage)
+    trial = study.ask({"a": CategoricalDistribution([1, 2, 3])})
+    trial.set_user_attr("mlflow_run_id", "0123456789abcdef")  # not in this store
+    storage.record_heartbeat(config.trial_id(storage, trial.number))
+    time.sleep(4)
+    with experimental_ok():
+        optuna.storages.fail_stale_trials(study)
+    dead, retry = study.trials
+    assert dead.state == TrialState.FAIL and retry.state == TrialState.WAITING
+
+
+@pytest.mark.parametrize("url", ["sqlit:///x.db", "postgres://nobody@localhost/x"])
+def test_a_storage_that_cannot_be_opened_is_named(url):
+    with pytest.raises(ValueError, match=rf"study storage '{url}' \(hydra.sweeper.storage\) "
+                                         r"cannot be opened"):
+        StudyConfig("s", url).open_storage()

@@ -14,7 +14,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+_UMASK = os.umask(0)  # read once (it can only be read by setting it), then put back
+os.umask(_UMASK)
 
 
 class CheckpointWriteError(OSError):
@@ -37,6 +41,7 @@ def save_atomically(obj: Any, path: str | Path) -> None:
         raise _write_error(path, exc) from exc
     try:
         with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), 0o666 & ~_UMASK)  # as open() would make it, not mkstemp's 0600
             torch.save(obj, f)
             f.flush()
             os.fsync(f.fileno())
@@ -68,3 +73,31 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         if storage_options is not None:
             raise TypeError(f"{type(self).__name__} takes no storage_options")
         save_atomically(checkpoint, path)
+
+
+class BestAndLastCheckpoint(ModelCheckpoint):
+    """ModelCheckpoint whose last.ckpt is always the last validated epoch's: Lightning 2.6
+    rewrites it only on epochs that also saved a top-k checkpoint, so after a plateau a
+    killed run resumed epochs back and logged them twice."""
+
+    @property
+    def state_key(self) -> str:
+        """ModelCheckpoint's key: checkpoints keep its state under it, and resume either way."""
+        return super().state_key.replace(type(self).__qualname__,
+                                         ModelCheckpoint.__qualname__, 1)
+
+    def on_train_epoch_end(self, trainer: Any, pl_module: Any) -> None:
+        super().on_train_epoch_end(trainer, pl_module)
+        self._save_last_if_missed(trainer, at_epoch_end=True)
+
+    def on_validation_end(self, trainer: Any, pl_module: Any) -> None:
+        super().on_validation_end(trainer, pl_module)
+        self._save_last_if_missed(trainer, at_epoch_end=False)
+
+    def _save_last_if_missed(self, trainer: Any, at_epoch_end: bool) -> None:
+        """last.ckpt now, where this is the hook ModelCheckpoint saves in (it depends on the
+        validation interval) and its own save skipped it."""
+        if (self.save_last and self._last_global_step_saved != trainer.global_step
+                and not self._should_skip_saving_checkpoint(trainer)
+                and self._should_save_on_train_epoch_end(trainer) == at_epoch_end):
+            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))

@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import random
 import shlex
 import threading
+import time
 import warnings
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -31,6 +33,7 @@ from tvae.config import configured
 from tvae.locks import sqlite_creation_lock
 
 log = logging.getLogger(__name__)
+SCHEMA_ATTEMPTS = 5  # workers starting together on a new database server
 # the summary's counts, in this order
 STATES = {TrialState.COMPLETE: "complete", TrialState.PRUNED: "pruned",
           TrialState.FAIL: "failed", TrialState.RUNNING: "running", TrialState.WAITING: "waiting"}
@@ -74,10 +77,25 @@ class StudyConfig:
         """The storage with heartbeats on, so that the RUNNING trials of a dead process can be
         told from live ones (see `StaleTrial` for what happens to those)."""
         stale = StaleTrial(self.tracking_uri, self.max_retries)
-        with sqlite_creation_lock(self.storage), experimental_ok():  # first users race on schema
-            return RDBStorage(self.storage, heartbeat_interval=self.heartbeat_interval,
-                              grace_period=self.grace_period,
-                              heartbeat_stale_trial_callback=stale)
+        import sqlalchemy.exc
+
+        attempts = SCHEMA_ATTEMPTS
+        while True:
+            try:  # first users race on the schema: sqlite under a lock, servers by retrying
+                with sqlite_creation_lock(self.storage), experimental_ok():
+                    return RDBStorage(self.storage, heartbeat_interval=self.heartbeat_interval,
+                                      grace_period=self.grace_period,
+                                      heartbeat_stale_trial_callback=stale)
+            except sqlalchemy.exc.IntegrityError:  # another worker created it meanwhile
+                attempts -= 1
+                if not attempts:
+                    raise
+                time.sleep(0.2 + random.random())
+            except (sqlalchemy.exc.ArgumentError, sqlalchemy.exc.OperationalError,
+                    sqlalchemy.exc.NoSuchModuleError, ModuleNotFoundError) as exc:
+                message = str(exc).strip().splitlines()[0]
+                raise ValueError(f"study storage {self.storage!r} (hydra.sweeper.storage) "
+                                 f"cannot be opened: {message}") from None
 
     def trial_id(self, storage: RDBStorage, number: int) -> int:
         """The storage's id of trial `number` (heartbeats are recorded by id)."""
@@ -104,9 +122,13 @@ class StaleTrial:
         if run_id and self.tracking_uri:
             import mlflow  # 2 s to import, and only needed once a job has died
 
-            client = mlflow.MlflowClient(self.tracking_uri)
-            client.set_tag(run_id, "sweep_state", STATES[TrialState.FAIL])
-            client.set_terminated(run_id, "FAILED")
+            try:  # another machine's store, or a server that is down: the retry still counts
+                client = mlflow.MlflowClient(self.tracking_uri)
+                client.set_tag(run_id, "sweep_state", STATES[TrialState.FAIL])
+                client.set_terminated(run_id, "FAILED")
+            except Exception as exc:
+                log.warning("trial %d: its MLflow run %s in %s could not be ended FAILED: %s",
+                            trial.number, run_id, self.tracking_uri, exc)
         log.warning("trial %d of study %r was stale (its job died): FAIL%s", trial.number,
                     study.study_name, ", queued again" if self.retry else "")
         if self.retry is not None:

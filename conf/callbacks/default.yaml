@@ -1,5 +1,5 @@
 model_checkpoint:
-  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  _target_: tvae.checkpointing.BestAndLastCheckpoint  # last.ckpt: every epoch
   dirpath: ${paths.output_dir}/checkpoints
   filename: "best"
   monitor: val/loss

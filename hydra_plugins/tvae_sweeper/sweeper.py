@@ -104,8 +104,6 @@ class TvaeSweeper(Sweeper):
                              "line has a choice(), range() or interval()")
         storage = self.study_config.open_storage()
         study = self._open_study(storage)
-        with experimental_ok():
-            optuna.storages.fail_stale_trials(study)  # trials of workers that died
         # every override of the invocation, so that each trial records how to retrain it
         hydra_overrides = [o for o in self.config.hydra.overrides.hydra
                            if not o.startswith("hydra.mode=")]
@@ -121,6 +119,8 @@ class TvaeSweeper(Sweeper):
                 while True:
                     while (len(in_flight) < self.n_jobs and asked < self.n_trials
                            and not over_budget and not self._study_full(study)):
+                        with experimental_ok():  # a worker that died since: fail, retry
+                            optuna.storages.fail_stale_trials(study)
                         trial = self._ask(study, storage, space)
                         in_flight[trial.number] = self.study_config.trial_id(storage, trial.number)
                         heartbeat.add(in_flight[trial.number])
@@ -192,10 +192,19 @@ class TvaeSweeper(Sweeper):
         with warnings.catch_warnings():  # the heartbeat is ours, not Study.optimize's
             warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed")
             number = study.ask().number  # nothing drawn yet
-        study.sampler = self._sampler(number)
-        # a Trial again, for the new sampler's before_trial; then it draws
-        trial = optuna.Trial(study, self.study_config.trial_id(storage, number))
-        space.suggest(trial)
+        try:
+            study.sampler = self._sampler(number)
+            # a Trial again, for the new sampler's before_trial; then it draws
+            trial = optuna.Trial(study, self.study_config.trial_id(storage, number))
+            space.suggest(trial)
+        except Exception as exc:  # the trial exists: not left RUNNING without a heartbeat
+            study.tell(number, state=TrialState.FAIL, skip_if_finished=True)
+            if isinstance(exc, ValueError) and "dynamic value space" in str(exc):
+                raise ValueError(f"study {study.study_name!r} drew its parameters from another "
+                                 f"search space than this sweep's (a choice() changed?): "
+                                 f"{exc}; give this sweep another hydra.sweeper.study_name"
+                                 ) from None
+            raise
         return trial
 
     def _settle(self, study: optuna.Study, storage: optuna.storages.RDBStorage,
