@@ -37,11 +37,10 @@ POLL_MS = 100  # how often the loop looks for a stop signal while idle
 LINGER_MS = 2000  # how long a stopping server waits to deliver the reply in hand
 
 
-def answer(predictor: Predictor, request: bytes | list[bytes]) -> list[bytes]:
-    """The reply frames to one raw request (its frames); any bad input becomes an error reply
-    naming it."""
+def answer(predictor: Predictor, frames: list[bytes]) -> list[bytes]:
+    """The reply frames to one request's frames; any bad input becomes an error reply naming
+    it."""
     try:
-        frames = [request] if isinstance(request, bytes) else request
         if len(frames) != 1:
             raise ValueError(f"a request is one frame (a JSON object), got {len(frames)}")
         msg = json.loads(frames[0])
