@@ -16,7 +16,7 @@ import torch
 
 from tests.conftest import TINY
 from tests.helpers import only_run
-from tvae import runs
+from tvae import runs, tracking
 from tvae.checkpoint import read_checkpoint
 from tvae.checkpointing import CheckpointWriteError, save_atomically
 from tvae.train import train
@@ -134,6 +134,32 @@ def test_a_failed_checkpoint_write_fails_the_run_and_leaves_no_partial_file(
         assert read_checkpoint(folder / name)["epoch"] == 0
         assert uploaded[f"checkpoints/{name}"] == (folder / name).stat().st_size
     assert run.data.tags["best_checkpoint"] == str(folder / "best.ckpt")
+
+
+def test_a_failed_checkpoint_upload_fails_the_run_and_keeps_the_files(make_cfg, tmp_path,
+                                                                      monkeypatch):
+    """The artifact store refuses the checkpoints at the end of a run that trained well (full,
+    unwritable, a server down): the run must not end FINISHED without them, and the caller
+    must hear where the files are."""
+    real_log_artifact = mlflow.MlflowClient.log_artifact
+
+    def refusing(self, run_id, local_path, artifact_path=None):
+        if artifact_path == "checkpoints":
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_log_artifact(self, run_id, local_path, artifact_path)
+
+    monkeypatch.setattr(mlflow.MlflowClient, "log_artifact", refusing)
+    with pytest.raises(tracking.CheckpointUploadError, match="No space left on device") as caught:
+        train(make_cfg(*TINY, "trainer.max_epochs=1", "test=false"))
+    folder = tmp_path / "run" / "checkpoints"
+    assert f"they are on disk: {folder / 'best.ckpt'}, {folder / 'last.ckpt'}" in str(
+        caught.value)
+    assert read_checkpoint(folder / "best.ckpt")["epoch"] == 0  # whole, where it says
+    client, run = only_run(tmp_path)
+    assert run.info.status == "FAILED"
+    assert "could not be uploaded" in run.data.tags["error"]
+    assert run.data.tags["best_checkpoint"] == str(folder / "best.ckpt")
+    assert client.list_artifacts(run.info.run_id, "checkpoints") == []
 
 
 def test_an_interrupted_run_is_killed_not_failed(make_cfg, tmp_path):

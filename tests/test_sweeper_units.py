@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import sys
 import time
 
@@ -14,7 +15,7 @@ from optuna.distributions import CategoricalDistribution, FloatDistribution, Int
 from optuna.trial import TrialState, create_trial
 
 from hydra_plugins.tvae_sweeper.space import SearchSpace, element
-from hydra_plugins.tvae_sweeper.sweeper import TvaeSweeper, _Processes
+from hydra_plugins.tvae_sweeper.sweeper import TvaeSweeper, _Processes, config_arguments
 from tvae.sweep_job import prediction_flops
 from tvae.sweeps import StudyConfig, experimental_ok, summary
 from tvae.sweeps import main as sweeps_main
@@ -182,11 +183,92 @@ def test_a_freed_slot_takes_the_next_job_at_once(tmp_path):
     start = time.monotonic()
     slots.start(0, number=0, overrides=["s=3"])
     slots.start(1, number=1, overrides=["s=0.1"])
-    assert slots.wait() == [1]  # the short job, not a batch of both
+    assert slots.wait() == [(1, None)]  # the short job, not a batch of both
     slots.start(2, number=2, overrides=["s=0.1"])
-    assert slots.wait() == [2] and time.monotonic() - start < 2.5
-    assert slots.wait() == [0] and time.monotonic() - start >= 3
+    assert slots.wait() == [(2, None)] and time.monotonic() - start < 2.5
+    assert slots.wait() == [(0, None)] and time.monotonic() - start >= 3
     assert (tmp_path / "2" / "job.out").is_file()
+
+
+def test_probes_hold_every_choice_and_both_ends_of_every_range():
+    space = SearchSpace.parse({"a": "choice(x, y, z)", "b": "interval(0.5, 2.0)",
+                               "c": "range(1, 5)", "d": "choice(7)"}, ["k=1"])
+    probes = space.probes()
+    assert probes[0] == {"a": "x", "b": 0.5, "c": 1, "d": 7}
+    assert len(probes) == 5 and all(p.keys() == probes[0].keys() for p in probes)
+    assert {p["a"] for p in probes} == {"x", "y", "z"}
+    assert {p["b"] for p in probes} == {0.5, 2.0} and {p["c"] for p in probes} == {1, 4}
+    # each probe changes one parameter from the first choices / low ends
+    assert all(sum(p[k] != probes[0][k] for k in p) == 1 for p in probes[1:])
+
+
+def test_job_processes_get_the_sweeps_config_flags_beyond_tvae_trains_own():
+    from tvae.config import CONFIG_DIR
+
+    def flags(name: str, sources: list[dict]) -> list[str]:
+        return config_arguments(OmegaConf.create({"hydra": {
+            "job": {"config_name": name}, "runtime": {"config_sources": sources}}}))
+
+    own = [{"path": "hydra.conf", "schema": "pkg", "provider": "hydra"},
+           {"path": CONFIG_DIR, "schema": "file", "provider": "main"},
+           {"path": "/x/extra", "schema": "file", "provider": "hydra.searchpath in command-line"}]
+    assert flags("train", own) == []  # hydra.searchpath is an override: passed on as one
+    assert flags("mine", [*own[:1], {"path": "/y/conf", "schema": "file", "provider": "main"},
+                          {"path": "/z/cd", "schema": "file", "provider": "command-line"}]) == [
+        "--config-name=mine", "--config-path=/y/conf", "--config-dir=/z/cd"]
+    assert flags("train", [{"path": "pkg.conf", "schema": "pkg", "provider": "main"}]) == [
+        "--config-path=pkg://pkg.conf"]
+
+
+def _trial_with_run(tmp_path, mlflow_uri: str, **study_settings):
+    """A RUNNING trial of a fresh study whose job has an MLflow run in `mlflow_uri`."""
+    client = mlflow.MlflowClient(mlflow_uri)
+    run_id = client.create_run(client.create_experiment(f"e{time.monotonic_ns()}")).info.run_id
+    sweeper = _sweeper(storage=f"sqlite:///{tmp_path}/optuna.db", mlflow_tracking_uri=mlflow_uri,
+                       **study_settings)
+    storage = sweeper.study_config.open_storage()
+    study = optuna.create_study(study_name="s", storage=storage)
+    trial = study.ask({"a": CategoricalDistribution([1, 2, 3])})
+    trial.set_user_attr("mlflow_run_id", run_id)
+    return sweeper, storage, study, client, run_id
+
+
+def test_a_slot_job_killed_by_a_signal_ends_its_run_failed_and_is_retried(tmp_path, tiny_run):
+    """SIGKILL (the OOM killer) leaves a slot job no time to end its trial or MLflow run: the
+    sweeper, seeing the signal, does both and queues the retry, as for a stale trial."""
+    mlflow_uri = f"sqlite:///{tiny_run['root']}/mlruns/mlflow.db"
+    sweeper, storage, study, client, run_id = _trial_with_run(tmp_path, mlflow_uri,
+                                                             max_retries=1)
+    slots = _Processes([sys.executable, "-c", "import time; time.sleep(60)"], tmp_path, [], 2)
+    slots.start(0, number=0, overrides=[])
+    slots.running[0][0].send_signal(signal.SIGKILL)
+    assert slots.wait() == [(0, signal.SIGKILL)]
+    assert sweeper._settle(study, storage, 0, signal.SIGKILL) == TrialState.FAIL
+    dead, retry = study.trials
+    assert dead.state == TrialState.FAIL
+    assert retry.state == TrialState.WAITING and retry.params == dead.params
+    assert retry.system_attrs["retry_history"] == [0]
+    run = client.get_run(run_id)
+    assert run.info.status == "FAILED" and run.data.tags["sweep_state"] == "failed"
+
+    # the retry killed too: max_retries=1 is spent, so no third trial
+    assert study.ask().number == 1  # the waiting retry
+    assert sweeper._settle(study, storage, 1, signal.SIGKILL) == TrialState.FAIL
+    assert len(study.trials) == 2
+
+
+def test_a_job_that_exits_without_telling_is_failed_and_not_retried(tmp_path, tiny_run):
+    """An exit code (a crash before training, a config error) is no death: retrying would fail
+    the same way, and its MLflow run, if any, is the job's own to end."""
+    mlflow_uri = f"sqlite:///{tiny_run['root']}/mlruns/mlflow.db"
+    sweeper, storage, study, client, run_id = _trial_with_run(tmp_path, mlflow_uri,
+                                                             max_retries=1)
+    slots = _Processes([sys.executable, "-c", "raise SystemExit(3)"], tmp_path, [], 2)
+    slots.start(0, number=0, overrides=[])
+    assert slots.wait() == [(0, None)]
+    assert sweeper._settle(study, storage, 0, None) == TrialState.FAIL
+    assert [t.state for t in study.trials] == [TrialState.FAIL]
+    assert client.get_run(run_id).info.status == "RUNNING"
 
 
 def test_a_stale_trial_ends_its_mlflow_run_and_is_queued_again(tmp_path, tiny_run):

@@ -115,10 +115,12 @@ def test_a_killed_worker_a_rerun_with_pruning_and_the_retrain_command(
     args = ["hparams_search=hopeless", TEST_SWEEPS, *job(mlflow_uri, "sweep_killed"),
             f"hydra.sweeper.storage={storage}",
             *FAST_HEARTBEAT]
-    paused = tmp_path / "paused"  # the worker's first job waits there, mid-epoch, to be killed
+    # the worker's first job waits in its second epoch (the first one's checkpoint written) to
+    # be killed there
+    paused = tmp_path / "paused"
     worker = sweep_process(tmp_path, *args, f"hydra.sweep.dir={tmp_path}/killed",
                            "+callbacks.pause._target_=tests.helpers.PauseAtEpoch",
-                           "+callbacks.pause.epoch=0", f"+callbacks.pause.marker={paused}")
+                           "+callbacks.pause.epoch=1", f"+callbacks.pause.marker={paused}")
 
     def training() -> optuna.trial.FrozenTrial | None:  # trial 0 once its job trains
         try:
@@ -139,21 +141,32 @@ def test_a_killed_worker_a_rerun_with_pruning_and_the_retrain_command(
     study.enqueue_trial(LEARNS)  # what a user queued: one that learns, one that cannot
     study.enqueue_trial(HOPELESS)
 
-    sweep_here(monkeypatch, tmp_path, *args, "hydra.sweeper.n_trials=3",
-               f"hydra.sweep.dir={tmp_path}/rerun")
+    sweep_here(monkeypatch, tmp_path, *args, "hydra.sweeper.n_trials=4",
+               "hydra.sweeper.max_retries=1", f"hydra.sweep.dir={tmp_path}/rerun")
 
     trials = optuna.load_study(study_name="hopeless", storage=storage).trials
-    assert len(trials) == 4
+    assert len(trials) == 5
     assert trials[killed.number].state == TrialState.FAIL  # stale: marked by the rerun
     assert trials[1].state == TrialState.COMPLETE and trials[2].state == TrialState.PRUNED
     assert all(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in trials[1:])
-    assert trials[3].params != killed.params  # the rerun's own draw replays nothing
+    # trial 3 retried the killed one: the same parameters, resumed from its last checkpoint
+    # in its MLflow run, which logged each epoch once
+    retry = trials[3]
+    assert retry.params == killed.params and retry.system_attrs["retry_history"] == [0]
+    assert retry.user_attrs["last_checkpoint"] == killed.user_attrs["last_checkpoint"]
+    assert Path(killed.user_attrs["last_checkpoint"]).parent == tmp_path / "killed/0/checkpoints"
+    assert trials[4].params != killed.params  # the rerun's own draw replays nothing
     runs = runs_by_trial(mlflow_uri, "sweep_killed")
-    check_runs(trials, runs)  # the killed job's run too: ended FAILED by the rerun
-    # the killed trial keeps its own run; no other trial got it
-    assert runs[killed.number].info.run_id == killed.user_attrs["mlflow_run_id"]
+    check_runs(trials, runs)
+    run = runs[retry.number]
+    assert run.info.run_id == killed.user_attrs["mlflow_run_id"] == retry.user_attrs[
+        "mlflow_run_id"]
+    assert run.data.tags["resumes_trial"] == str(killed.number)
+    history = mlflow.MlflowClient(mlflow_uri).get_metric_history(run.info.run_id, "val/loss")
+    assert len(history) == 2 and len({m.step for m in history}) == 2  # epochs 0 and 1
+    # no other trial got the killed trial's run
     assert killed.user_attrs["mlflow_run_id"] not in {
-        t.user_attrs["mlflow_run_id"] for t in trials if t.state == TrialState.COMPLETE}
+        t.user_attrs["mlflow_run_id"] for t in trials if t.number not in (0, 3)}
 
     # the summary's retrain command composes the best trial's resolved config
     best = optuna.load_study(study_name="hopeless", storage=storage).best_trial
@@ -199,6 +212,27 @@ def test_failing_trials_are_fail_and_the_sweep_goes_on_within_the_budget(
     assert [t.state.name for t in study.trials[3:]] == ["FAIL", "WAITING"]
 
 
+@pytest.mark.parametrize(("sweep", "message"), [
+    ("model=choice(tvae, tvea)", "model=tvea cannot be composed, so no trial would run: In "
+                                 "'train': Could not find 'model/tvea'"),
+    ("data.missing_rat=interval(0.0, 0.2)", "data.missing_rat=0.0 cannot be composed, so no "
+                                            "trial would run: Could not override"),
+    ("trainer.max_epochs=range(0, 3)", "trainer.max_epochs=0 cannot be composed, so no trial "
+                                       "would run: trainer.max_epochs must be an integer >= 1"),
+])
+def test_a_sweep_whose_jobs_cannot_be_composed_stops_before_any_trial(
+        tmp_path, monkeypatch, capsys, sweep, message):
+    storage = tmp_path / "optuna.db"
+    with pytest.raises(SystemExit) as stopped:
+        sweep_here(monkeypatch, tmp_path, "hparams_search=hopeless", TEST_SWEEPS, *JOB, sweep,
+                   f"hydra.sweeper.storage=sqlite:///{storage}",
+                   f"hydra.sweep.dir={tmp_path}/sweep")
+    err = capsys.readouterr().err
+    assert stopped.value.code == 1 and message in err
+    assert "Traceback" not in err  # the message alone
+    assert not storage.exists()  # no study, no trial, no MLflow run
+
+
 def test_the_pareto_sweep_scores_error_and_prediction_cost(tmp_path, monkeypatch, mlflow_uri):
     storage = f"sqlite:///{tmp_path}/optuna.db"
     small = ["model.config.latent_dim=choice(16)", "sweep.hidden=choice(32, 64)",
@@ -227,17 +261,18 @@ def postgres_url() -> Iterator[str]:
 
 def test_two_workers_share_one_postgresql_study(tmp_path, monkeypatch, postgres_url, mlflow_uri):
     """Worker A runs its trials in two slots (processes), worker B in its own process; the
-    trials they take from the queue end once each, and B's complete trials let A prune."""
+    trials they take from the queue end once each, and B's complete trials let A prune. A finds
+    the test sweeps through --config-dir, which its slot processes must be given too."""
     study = optuna.create_study(study_name="hopeless", storage=postgres_url)
     for params in (LEARNS, LEARNS, HOPELESS, HOPELESS):
         study.enqueue_trial(params)
-    args = ["hparams_search=hopeless", TEST_SWEEPS, *job(mlflow_uri, "sweep_postgres"),
+    args = ["hparams_search=hopeless", *job(mlflow_uri, "sweep_postgres"),
             "hydra.sweeper.n_trials=2",
             f"hydra.sweeper.storage='{postgres_url}'"]
-    worker_a = sweep_process(tmp_path, *args, "hydra.sweeper.n_jobs=2",
-                             f"hydra.sweep.dir={tmp_path}/a")
+    worker_a = sweep_process(tmp_path, f"--config-dir={REPO}/tests/conf", *args,
+                             "hydra.sweeper.n_jobs=2", f"hydra.sweep.dir={tmp_path}/a")
     try:
-        sweep_here(monkeypatch, tmp_path, *args, f"hydra.sweep.dir={tmp_path}/b")
+        sweep_here(monkeypatch, tmp_path, TEST_SWEEPS, *args, f"hydra.sweep.dir={tmp_path}/b")
         out, _ = worker_a.communicate(timeout=400)
     finally:
         worker_a.kill()
@@ -252,6 +287,9 @@ def test_two_workers_share_one_postgresql_study(tmp_path, monkeypatch, postgres_
     check_runs(trials, runs)
     worker = {t.number: "a" if f"hydra.sweep.dir={tmp_path}/a" in t.user_attrs["overrides"]
               else "b" for t in trials}
+    for t in trials:  # retrain commands hold the config flag where the sweep had one
+        flag = f"--config-dir={REPO}/tests/conf" in t.user_attrs["overrides"]
+        assert flag == (worker[t.number] == "a")
     assert sorted(worker.values()) == ["a", "a", "b", "b"]
     pruned = [worker[t.number] for t in trials if t.state == TrialState.PRUNED]
     complete = [worker[t.number] for t in trials if t.state == TrialState.COMPLETE]

@@ -30,6 +30,7 @@ def _find_config_dir() -> Path:
 
 
 CONFIG_DIR = str(_find_config_dir())
+TRAIN_CONFIG = "train"  # tvae-train's primary config, conf/train.yaml
 IN_CHECKOUT = Path(CONFIG_DIR).parent == _PACKAGE.parent
 
 

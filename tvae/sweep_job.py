@@ -4,27 +4,33 @@ The sweeper passes the trial's number as `+sweep_trial=<number>`; study and stor
 job's own `hydra.sweeper` config. From then on the job owns the trial, through the shared
 storage, wherever it runs (in the sweeper's process, in a slot process, on another machine): it
 beats the trial's heartbeat, reports the monitored metric to the pruner every validation epoch,
-records its MLflow run and checkpoint on the trial, and tells Optuna how it ended.
+records its MLflow run and checkpoints on the trial, and tells Optuna how it ended. A retry
+of a trial whose job died (`tvae.sweeps.StaleTrial`) resumes from that job's last checkpoint
+when the file is on this machine, in the same MLflow run; elsewhere it starts afresh.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Protocol
 
 import lightning as L
 import numpy as np
 import optuna
 from hydra.core.hydra_config import HydraConfig
+from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 from omegaconf import DictConfig, open_dict
 from optuna.trial import TrialState
 
 from hydra_plugins.tvae_sweeper.config import TvaeSweeperConf
+from tvae.checkpoint import read_checkpoint
 from tvae.sweeps import STATES, Heartbeat, StudyConfig, make_pruner
 
 log = logging.getLogger(__name__)
+LAST_CHECKPOINT = "last_checkpoint"  # the trial's user attribute: where its job's last.ckpt is
 
 
 class TrainingOutcome(Protocol):
@@ -59,10 +65,11 @@ COSTS: dict[str, Callable[[str], float]] = {"cost/predict_flops": prediction_flo
 
 class TrialCallback(L.Callback):
     """Ties the Lightning run to its Optuna trial: records the MLflow run on the trial as soon
-    as the trainer sets up (fit, or validate for a fitted model); after every validation
-    epoch reports `monitor` as the trial's intermediate value and raises optuna.TrialPruned
-    when the study's pruner says so (`monitor` None: no reports, as for multi-objective
-    studies, which Optuna cannot prune)."""
+    as the trainer sets up (fit, or validate for a fitted model), and the last checkpoint's
+    path when training starts (a retry resumes from it); after every validation epoch reports
+    `monitor` as the trial's intermediate value and raises optuna.TrialPruned when the
+    study's pruner says so (`monitor` None: no reports, as for multi-objective studies, which
+    Optuna cannot prune)."""
 
     def __init__(self, trial: optuna.Trial, monitor: str | None) -> None:
         self.trial = trial
@@ -73,6 +80,12 @@ class TrialCallback(L.Callback):
         if self.mlflow is None and isinstance(trainer.logger, MLFlowLogger):
             self.mlflow = trainer.logger
             self.trial.set_user_attr("mlflow_run_id", self.mlflow.run_id)
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        ckpt = trainer.checkpoint_callback
+        if isinstance(ckpt, ModelCheckpoint) and ckpt.save_last and ckpt.dirpath:
+            last = Path(ckpt.dirpath) / f"{ckpt.CHECKPOINT_NAME_LAST}{ckpt.FILE_EXTENSION}"
+            self.trial.set_user_attr(LAST_CHECKPOINT, str(last.resolve()))
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if self.monitor is None or trainer.sanity_checking:
@@ -138,6 +151,7 @@ class SweepTrial:
         with open_dict(cfg):
             cfg.tags = {**(cfg.get("tags") or {}), "study": self.study.study_name,
                         "trial": self.number}
+        self._resume_retry(cfg)
         trial = optuna.Trial(self.study, self.trial_id)
         tracker = TrialCallback(trial, self.objectives[0] if len(self.objectives) == 1 else None)
         with Heartbeat(self.storage, self.heartbeat_interval) as heartbeat:
@@ -156,6 +170,30 @@ class SweepTrial:
             trial.set_user_attr("checkpoint", result.best_checkpoint)
             self._finish(tracker, values=values)
         return values[0] if len(values) == 1 else values
+
+    def _resume_retry(self, cfg: DictConfig) -> None:
+        """A retry of a trial whose job died goes on from that job's last checkpoint (which
+        also continues its MLflow run), unless the job sets `ckpt_path` itself; without a
+        readable checkpoint here (not trained that far, another machine's disk) it starts
+        afresh."""
+        frozen = self.storage.get_trial(self.trial_id)
+        history = frozen.system_attrs.get("retry_history")
+        path = frozen.user_attrs.get(LAST_CHECKPOINT)
+        if not history or cfg.get("ckpt_path") is not None:
+            return
+        try:
+            if path is None:
+                raise FileNotFoundError("its job saved no checkpoint")
+            read_checkpoint(path)  # whole and a tvae checkpoint (train checks the model)
+        except (OSError, ValueError) as exc:
+            log.warning("trial %d retries trial %d from the start: %s", self.number,
+                        history[-1], exc)
+            return
+        log.info("trial %d retries trial %d from its last checkpoint %s", self.number,
+                 history[-1], path)
+        with open_dict(cfg):
+            cfg.ckpt_path = path
+            cfg.tags["resumes_trial"] = history[-1]
 
     def _finish(self, tracker: TrialCallback, values: list[float] | None = None,
                 state: TrialState | None = None) -> None:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import optuna
+from hydra.errors import CompactHydraException
 from hydra.utils import instantiate
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
@@ -37,6 +38,10 @@ SCHEMA_ATTEMPTS = 5  # workers starting together on a new database server
 # the summary's counts, in this order
 STATES = {TrialState.COMPLETE: "complete", TrialState.PRUNED: "pruned",
           TrialState.FAIL: "failed", TrialState.RUNNING: "running", TrialState.WAITING: "waiting"}
+
+
+class SweepError(CompactHydraException, ValueError):
+    """A sweep that cannot run as configured: Hydra prints its message alone, no traceback."""
 
 
 @contextmanager
@@ -73,10 +78,14 @@ class StudyConfig:
                    int(sweeper["heartbeat_interval"]), int(sweeper["grace_period"]),
                    int(sweeper["max_retries"]), None if uri is None else str(uri))
 
+    def dead_trial(self) -> StaleTrial:
+        """What happens to a trial whose job died: its MLflow run ended, the trial retried."""
+        return StaleTrial(self.tracking_uri, self.max_retries)
+
     def open_storage(self) -> RDBStorage:
         """The storage with heartbeats on, so that the RUNNING trials of a dead process can be
         told from live ones (see `StaleTrial` for what happens to those)."""
-        stale = StaleTrial(self.tracking_uri, self.max_retries)
+        stale = self.dead_trial()
         import sqlalchemy.exc
 
         attempts = SCHEMA_ATTEMPTS
@@ -94,7 +103,7 @@ class StudyConfig:
             except (sqlalchemy.exc.ArgumentError, sqlalchemy.exc.OperationalError,
                     sqlalchemy.exc.NoSuchModuleError, ModuleNotFoundError) as exc:
                 message = str(exc).strip().splitlines()[0]
-                raise ValueError(f"study storage {self.storage!r} (hydra.sweeper.storage) "
+                raise SweepError(f"study storage {self.storage!r} (hydra.sweeper.storage) "
                                  f"cannot be opened: {message}") from None
 
     def trial_id(self, storage: RDBStorage, number: int) -> int:
@@ -107,17 +116,20 @@ class StudyConfig:
 
 
 class StaleTrial:
-    """Called for each trial that `optuna.storages.fail_stale_trials` has just marked FAIL: its
-    job died, so its MLflow run (if it got one) is ended FAILED here; then the trial is queued
-    again with the same parameters, up to max_retries times."""
+    """Called for each trial that `optuna.storages.fail_stale_trials` (or the sweeper, for a
+    slot job killed by a signal) has just marked FAIL: its job died, so its MLflow run (if it
+    got one) is ended FAILED here; then the trial is queued again with the same parameters, up
+    to max_retries times, and the retry resumes from the dead job's last checkpoint where that
+    file is at hand (`tvae.sweep_job.SweepTrial`)."""
 
     def __init__(self, tracking_uri: str | None, max_retries: int) -> None:
         self.tracking_uri = tracking_uri
+        self.max_retries = max_retries
         with experimental_ok():
-            self.retry = (RetryHeartbeatStaleTrialCallback(max_retry=max_retries)
-                          if max_retries else None)
+            self.retry = RetryHeartbeatStaleTrialCallback(max_retry=max_retries)
 
-    def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
+    def __call__(self, study: optuna.Study, trial: FrozenTrial,
+                 why: str = "was stale (its job died)") -> None:
         run_id = trial.user_attrs.get("mlflow_run_id")
         if run_id and self.tracking_uri:
             import mlflow  # 2 s to import, and only needed once a job has died
@@ -129,9 +141,12 @@ class StaleTrial:
             except Exception as exc:
                 log.warning("trial %d: its MLflow run %s in %s could not be ended FAILED: %s",
                             trial.number, run_id, self.tracking_uri, exc)
-        log.warning("trial %d of study %r was stale (its job died): FAIL%s", trial.number,
-                    study.study_name, ", queued again" if self.retry else "")
-        if self.retry is not None:
+        retries = len(trial.system_attrs.get("retry_history", []))  # before this one
+        again = retries < self.max_retries
+        log.warning("trial %d of study %r %s: FAIL%s", trial.number, study.study_name, why,
+                    f", queued again (retry {retries + 1} of {self.max_retries})" if again else
+                    f", not retried (max_retries={self.max_retries})")
+        if again:
             self.retry(study, trial)
 
 
@@ -184,8 +199,9 @@ def make_pruner(config: Mapping[str, Any] | None) -> optuna.pruners.BasePruner:
 
 
 def retrain_command(trial: FrozenTrial) -> str | None:
-    """`tvae-train` with every override of the trial's job (those of the sweep invocation and
-    the trial's parameters) as a single run; None for a trial without recorded overrides."""
+    """`tvae-train` with every config flag and override of the trial's job (those of the sweep
+    invocation and the trial's parameters) as a single run; None for a trial without recorded
+    overrides."""
     overrides = trial.user_attrs.get("overrides")
     if overrides is None:
         return None

@@ -20,6 +20,10 @@ if TYPE_CHECKING:
 ERROR_TAG = "error"  # why a FAILED or KILLED run ended
 
 
+class CheckpointUploadError(RuntimeError):
+    """Training ended but the checkpoints did not reach the MLflow run; they are on disk."""
+
+
 def prepare_store(tracking_uri: str) -> None:
     """Create (or migrate) an MLflow store before use, so that concurrent processes starting on
     a fresh sqlite store (sweep workers) do not race on its schema."""
@@ -137,9 +141,10 @@ class RunRecord:
 
     def close(self, ckpt: ModelCheckpoint | None, error: BaseException | None) -> None:
         """Upload the checkpoints (they stay on disk either way) and set the run's true status:
-        FINISHED; FAILED, or KILLED when interrupted, with the error as a tag. A continued run
-        that never went live (its resume failed, or nothing was left to train) gets back the
-        status and end time it had."""
+        FINISHED; FAILED, or KILLED when interrupted, with the error as a tag. A failed upload
+        fails the run too, and after a run that went well raises CheckpointUploadError. A
+        continued run that never went live (its resume failed, or nothing was left to train)
+        gets back the status and end time it had."""
         if self.logger is None:
             return
         client = self.logger.experiment
@@ -150,15 +155,31 @@ class RunRecord:
             else:
                 client.update_run(self.run_id, prior.status)
             return
-        self.log_checkpoints(ckpt)
-        if error is None:
+        upload = self._upload_checkpoints(ckpt)
+        if error is None and upload is None:
             client.set_terminated(self.run_id, "FINISHED")
             return
-        reason = f"{type(error).__name__}: {error}"[:1000]
+        reason = "; ".join(f"{type(e).__name__}: {e}" for e in (error, upload) if e)[:2000]
         # Lightning turns Ctrl-C into SystemExit(1); SIGTERM is a SystemExit too
         killed = isinstance(error, KeyboardInterrupt | SystemExit)
         client.set_tag(self.run_id, ERROR_TAG, f"interrupted ({reason})" if killed else reason)
         client.set_terminated(self.run_id, "KILLED" if killed else "FAILED")
+        if error is None:  # the run itself went well: its caller must still hear of this
+            raise upload
+
+    def _upload_checkpoints(self, ckpt: ModelCheckpoint | None) -> CheckpointUploadError | None:
+        """`log_checkpoints`; a store that refuses them (full, down, no permission) is the
+        error returned, naming the files, which stay on disk."""
+        try:
+            self.log_checkpoints(ckpt)
+        except Exception as exc:
+            files = [p for p in (ckpt.best_model_path, ckpt.last_model_path) if p] if ckpt else []
+            upload = CheckpointUploadError(
+                f"the checkpoints could not be uploaded to MLflow run {self.run_id} "
+                f"({type(exc).__name__}: {exc}); they are on disk: {', '.join(files)}")
+            upload.__cause__ = exc
+            return upload
+        return None
 
 
 class Heartbeat(Callback):

@@ -23,7 +23,7 @@ from omegaconf import DictConfig
 
 from tvae.checkpoint import check_resumable, read_checkpoint
 from tvae.checkpointing import AtomicCheckpointIO
-from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
+from tvae.config import CONFIG_DIR, TRAIN_CONFIG, instantiate, silence_benign_warnings
 from tvae.forecaster import FlightData, build_forecaster, flight_arrays
 from tvae.models import ForecastModule
 from tvae.nets.tvae import TVAEConfig
@@ -262,7 +262,7 @@ def _floats(metrics: dict[str, Any]) -> dict[str, float]:
     return {k: float(v) for k, v in metrics.items()}
 
 
-@hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="train")
+@hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name=TRAIN_CONFIG)
 def main(cfg: DictConfig) -> float | list[float] | None:
     """Hydra entry point: returns the optimised metric.
 

@@ -18,6 +18,8 @@ from optuna.distributions import (
     IntDistribution,
 )
 
+from tvae.sweeps import SweepError
+
 _PARSER = OverridesParser.create()
 _CATEGORICAL = (type(None), bool, int, float, str)
 
@@ -58,6 +60,17 @@ class SearchSpace:
                 assert isinstance(d, FloatDistribution)
                 trial.suggest_float(name, d.low, d.high, step=d.step, log=d.log)
 
+    def probes(self) -> list[dict[str, Any]]:
+        """Parameter sets that between them hold every choice and both ends of every range:
+        each parameter's values in turn, the others at their first choice or low end."""
+        ends = {name: (d.choices if isinstance(d, CategoricalDistribution) else (d.low, d.high))
+                for name, d in self.distributions.items()}
+        base = {name: values[0] for name, values in ends.items()}
+        probes = [base]
+        for name, values in ends.items():
+            probes += [{**base, name: v} for v in values[1:] if v != values[0]]
+        return probes
+
     def overrides(self, params: Mapping[str, Any]) -> list[str]:
         """The overrides of one job: the shared ones, then the trial's parameter values."""
         return [*self.fixed, *(f"{k}={element(v)}" for k, v in params.items())]
@@ -89,18 +102,18 @@ def _distribution(override: Override) -> BaseDistribution:
     if isinstance(sweep, ChoiceSweep):
         bad = [c for c in sweep.list if not isinstance(c, _CATEGORICAL)]
         if bad:
-            raise ValueError(f"{line}: choices must be null, bool, int, float or str, got {bad}")
+            raise SweepError(f"{line}: choices must be null, bool, int, float or str, got {bad}")
         if log:
-            raise ValueError(f"{line}: tag(log, ...) needs range() or interval(), not choice()")
+            raise SweepError(f"{line}: tag(log, ...) needs range() or interval(), not choice()")
         return CategoricalDistribution(list(sweep.list))
     if isinstance(sweep, RangeSweep):
         values = list(sweep.range())
         if not values:
-            raise ValueError(f"{line}: the range is empty")
+            raise SweepError(f"{line}: the range is empty")
         low, high, step = min(values), max(values), abs(sweep.step)
         integers = all(isinstance(v, int) for v in values)
         if log and not (integers and step == 1):
-            raise ValueError(f"{line}: tag(log, range()) needs integers with step 1; "
+            raise SweepError(f"{line}: tag(log, range()) needs integers with step 1; "
                              f"use tag(log, interval()) for floats")
         if integers:
             return IntDistribution(low, high, log=log, step=step)
@@ -109,4 +122,4 @@ def _distribution(override: Override) -> BaseDistribution:
         if isinstance(sweep.start, int) and isinstance(sweep.end, int):
             return IntDistribution(sweep.start, sweep.end, log=log)
         return FloatDistribution(float(sweep.start), float(sweep.end), log=log)
-    raise ValueError(f"{line}: use choice(), range() or interval() (with tag(log, ...)) to sweep")
+    raise SweepError(f"{line}: use choice(), range() or interval() (with tag(log, ...)) to sweep")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -23,6 +24,7 @@ from typing import Any
 import optuna
 from hydra.core.plugins import Plugins
 from hydra.core.utils import JobStatus
+from hydra.errors import CompactHydraException
 from hydra.plugins.launcher import Launcher
 from hydra.plugins.sweeper import Sweeper
 from hydra.types import HydraContext, TaskFunction
@@ -31,7 +33,15 @@ from omegaconf import DictConfig, OmegaConf
 from optuna.trial import TrialState
 
 from hydra_plugins.tvae_sweeper.space import SearchSpace, element
-from tvae.sweeps import Heartbeat, StudyConfig, experimental_ok, make_pruner, summary
+from tvae.config import CONFIG_DIR, TRAIN_CONFIG
+from tvae.sweeps import (
+    Heartbeat,
+    StudyConfig,
+    SweepError,
+    experimental_ok,
+    make_pruner,
+    summary,
+)
 
 log = logging.getLogger(__name__)
 DIRECTIONS = ("minimize", "maximize")
@@ -39,7 +49,7 @@ DIRECTIONS = ("minimize", "maximize")
 COUNTED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING)
 
 
-class SweepStoppedError(RuntimeError):
+class SweepStoppedError(CompactHydraException, RuntimeError):
     """More trials failed than the failure budget allows."""
 
 
@@ -57,10 +67,10 @@ class TvaeSweeper(Sweeper):
         self.directions = [direction] if isinstance(direction, str) else list(direction)
         self.objectives = list(objectives)
         if any(d not in DIRECTIONS for d in self.directions):
-            raise ValueError(f"hydra.sweeper.direction: each must be one of {DIRECTIONS}, got "
+            raise SweepError(f"hydra.sweeper.direction: each must be one of {DIRECTIONS}, got "
                              f"{self.directions}")
         if len(self.objectives) != len(self.directions):
-            raise ValueError(f"hydra.sweeper: {len(self.objectives)} objectives "
+            raise SweepError(f"hydra.sweeper: {len(self.objectives)} objectives "
                              f"{self.objectives} for {len(self.directions)} directions")
         for name, value, least in (("n_trials", n_trials, 1), ("n_jobs", n_jobs, 1),
                                    ("max_trials_total", max_trials_total, 1),
@@ -68,14 +78,14 @@ class TvaeSweeper(Sweeper):
                                    ("heartbeat_interval", heartbeat_interval, 1),
                                    ("max_retries", max_retries, 0)):
             if value is not None and value < least:
-                raise ValueError(f"hydra.sweeper.{name} must be at least {least}, got {value}")
+                raise SweepError(f"hydra.sweeper.{name} must be at least {least}, got {value}")
         if grace_period <= heartbeat_interval:
-            raise ValueError(f"hydra.sweeper.grace_period={grace_period} must exceed "
+            raise SweepError(f"hydra.sweeper.grace_period={grace_period} must exceed "
                              f"heartbeat_interval={heartbeat_interval}: live trials would look "
                              f"stale")
         pruning = pruner is not None and pruner.get("_target_") != "optuna.pruners.NopPruner"
         if pruning and len(self.directions) > 1:
-            raise ValueError("Optuna prunes single-objective studies only: choose "
+            raise SweepError("Optuna prunes single-objective studies only: choose "
                              "hydra/sweeper/pruner=none for a multi-objective sweep")
         self.n_trials = n_trials
         self.n_jobs = n_jobs
@@ -100,16 +110,19 @@ class TvaeSweeper(Sweeper):
         assert self.config is not None and self.launcher is not None
         space = SearchSpace.parse(self.params, arguments)
         if not space.distributions:
-            raise ValueError("nothing to sweep: neither hydra.sweeper.params nor the command "
+            raise SweepError("nothing to sweep: neither hydra.sweeper.params nor the command "
                              "line has a choice(), range() or interval()")
+        self._check_jobs_compose(space)
         storage = self.study_config.open_storage()
         study = self._open_study(storage)
-        # every override of the invocation, so that each trial records how to retrain it
+        # every override and config flag of the invocation, so that each trial records how
+        # to retrain it
         hydra_overrides = [o for o in self.config.hydra.overrides.hydra
                            if not o.startswith("hydra.mode=")]
+        flags = config_arguments(self.config)
         jobs: _InProcess | _Processes = (
             _InProcess(self.launcher) if self.n_jobs == 1
-            else _Processes(_this_program(), Path(str(self.config.hydra.sweep.dir)),
+            else _Processes([*_this_program(), *flags], Path(str(self.config.hydra.sweep.dir)),
                             hydra_overrides, self.n_jobs))
         in_flight: dict[int, int] = {}  # trial number -> trial id
         asked = failed = 0
@@ -125,15 +138,16 @@ class TvaeSweeper(Sweeper):
                         in_flight[trial.number] = self.study_config.trial_id(storage, trial.number)
                         heartbeat.add(in_flight[trial.number])
                         overrides = space.overrides(trial.params)
-                        trial.set_user_attr("overrides", [*overrides, *hydra_overrides])
+                        trial.set_user_attr("overrides", [*flags, *overrides, *hydra_overrides])
                         jobs.start(asked, trial.number,
                                    [*overrides, f"+sweep_trial={trial.number}"])
                         asked += 1
                     if not in_flight:
                         break
-                    for number in jobs.wait():
+                    for number, killed_by in jobs.wait():
                         heartbeat.discard(in_flight.pop(number))
-                        failed += self._settle(study, storage, number) == TrialState.FAIL
+                        state = self._settle(study, storage, number, killed_by)
+                        failed += state == TrialState.FAIL
                         over_budget = failed > self.max_failure_rate * self.n_trials
             finally:
                 jobs.stop()
@@ -146,6 +160,22 @@ class TvaeSweeper(Sweeper):
                 f"{study.study_name!r} failed, more than max_failure_rate={self.max_failure_rate}"
                 f" (sweep_max_failure_rate) of n_trials={self.n_trials}")
 
+    def _check_jobs_compose(self, space: SearchSpace) -> None:
+        """Compose the job config of every choice and range end once, before any trial: a
+        misspelt override, a choice() naming no config or a bad run setting would otherwise
+        fail trial after trial until the failure budget is spent."""
+        from tvae.train import check_run_config  # (not at plugin discovery: it loads torch)
+
+        assert self.hydra_context is not None and self.config is not None
+        for params in space.probes():
+            overrides = space.overrides(params)
+            try:
+                check_run_config(self.hydra_context.config_loader.load_sweep_config(
+                    self.config, overrides))
+            except Exception as exc:
+                raise SweepError(f"the sweep's job with {' '.join(overrides)} cannot be "
+                                 f"composed, so no trial would run: {exc}") from None
+
     def _open_study(self, storage: optuna.storages.RDBStorage) -> optuna.Study:
         """Create or load the study; check it optimises what this sweep does."""
         name = self.study_config.name
@@ -155,7 +185,7 @@ class TvaeSweeper(Sweeper):
         with experimental_ok():
             names = study.metric_names
             if directions != self.directions or names not in (None, self.objectives):
-                raise ValueError(
+                raise SweepError(
                     f"study {name!r} in {self.study_config.storage} optimises {names} "
                     f"({directions}), this sweep {self.objectives} ({self.directions}): a study "
                     f"keeps its objectives; give this sweep another hydra.sweeper.study_name")
@@ -200,7 +230,7 @@ class TvaeSweeper(Sweeper):
         except Exception as exc:  # the trial exists: not left RUNNING without a heartbeat
             study.tell(number, state=TrialState.FAIL, skip_if_finished=True)
             if isinstance(exc, ValueError) and "dynamic value space" in str(exc):
-                raise ValueError(f"study {study.study_name!r} drew its parameters from another "
+                raise SweepError(f"study {study.study_name!r} drew its parameters from another "
                                  f"search space than this sweep's (a choice() changed?): "
                                  f"{exc}; give this sweep another hydra.sweeper.study_name"
                                  ) from None
@@ -208,13 +238,20 @@ class TvaeSweeper(Sweeper):
         return trial
 
     def _settle(self, study: optuna.Study, storage: optuna.storages.RDBStorage,
-                number: int) -> TrialState:
-        """The trial's final state; FAIL for one whose job ended without telling (it crashed
-        before training or was killed)."""
+                number: int, killed_by: int | None = None) -> TrialState:
+        """The trial's final state; FAIL for one whose job ended without telling: it crashed
+        before training, or a signal killed its process (`killed_by`, e.g. SIGKILL from the
+        OOM killer). A killed job died like a stale trial's: its MLflow run is ended FAILED and
+        the trial retried (`StudyConfig.dead_trial`)."""
         frozen = storage.get_trial(self.study_config.trial_id(storage, number))
         if frozen.state == TrialState.RUNNING:
-            log.error("trial %d: its job ended without telling Optuna how: marked FAIL", number)
+            died = "" if killed_by is None else f" ({signal.Signals(killed_by).name} killed it)"
+            log.error("trial %d: its job ended without telling Optuna how%s: marked FAIL",
+                      number, died)
             frozen = study.tell(number, state=TrialState.FAIL, skip_if_finished=True)
+            if killed_by is not None:
+                self.study_config.dead_trial()(study, frozen, f"was killed by "
+                                               f"{signal.Signals(killed_by).name}")
         log.info("trial %d: %s %s", number, frozen.state.name, frozen.values or "")
         return frozen.state
 
@@ -235,9 +272,10 @@ class _InProcess:
             log.error("trial %d: %s: %s", number, type(exc).__name__, exc)
         self.done.append(number)
 
-    def wait(self) -> list[int]:
+    def wait(self) -> list[tuple[int, int | None]]:
+        """The trials whose jobs ended, none killed by a signal (they ran in this process)."""
         done, self.done = self.done, []
-        return done
+        return [(number, None) for number in done]
 
     def stop(self) -> None:
         """Nothing runs between calls."""
@@ -268,16 +306,20 @@ class _Processes:
         log.info("#%d (trial %d): %s  [output: %s]", job_idx, number, " ".join(overrides), output)
         self.running[number] = (proc, output)
 
-    def wait(self) -> list[int]:
+    def wait(self) -> list[tuple[int, int | None]]:
+        """As soon as any job has ended: the trials whose jobs ended, each with the signal that
+        killed its process (None: it exited)."""
         while True:
             done = [n for n, (proc, _) in self.running.items() if proc.poll() is not None]
             if done:
+                ended = []
                 for number in done:
                     proc, output = self.running.pop(number)
                     if proc.returncode:
                         log.error("trial %d: its job exited with %d, see %s", number,
                                   proc.returncode, output)
-                return done
+                    ended.append((number, -proc.returncode if proc.returncode < 0 else None))
+                return ended
             time.sleep(0.2)
 
     def stop(self) -> None:
@@ -285,6 +327,22 @@ class _Processes:
             proc.terminate()
         for proc, _ in self.running.values():
             proc.wait()
+
+
+def config_arguments(config: DictConfig) -> list[str]:
+    """The sweep command line's config flags that a job process must be given to compose the
+    same configs: --config-name, --config-path and each --config-dir, where they differ from
+    tvae-train's own."""
+    arguments = []
+    if config.hydra.job.config_name != TRAIN_CONFIG:
+        arguments.append(f"--config-name={config.hydra.job.config_name}")
+    for source in config.hydra.runtime.config_sources:
+        where = source.path if source.schema == "file" else f"{source.schema}://{source.path}"
+        if source.provider == "main" and where != CONFIG_DIR:
+            arguments.append(f"--config-path={where}")
+        elif source.provider == "command-line":
+            arguments.append(f"--config-dir={source.path}")
+    return arguments
 
 
 def _this_program() -> list[str]:
