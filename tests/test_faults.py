@@ -253,3 +253,51 @@ def test_last_ckpt_is_the_last_epoch_even_when_it_is_not_the_best(make_cfg, tmp_
     umask = os.umask(0)
     os.umask(umask)
     assert (folder / "last.ckpt").stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_a_run_resumed_in_a_moved_folder_keeps_its_best_and_its_last(make_cfg, tmp_path):
+    """The checkpoints name the folder they were written in; after the run folder moved
+    (another disk, a copy to another machine) Lightning alone forgot the best score, so the
+    next epoch replaced best.ckpt however bad, and wrote last-v1.ckpt. Monitoring the epoch
+    number (mode min), epoch 0 stays the best."""
+    first = make_cfg(*TINY, "logger=none", "test=false", "trainer.max_epochs=2",
+                     "callbacks.model_checkpoint.monitor=epoch",
+                     "callbacks.early_stopping.monitor=val/loss",
+                     "callbacks.early_stopping.patience=10")
+    train(first)
+    moved = tmp_path / "elsewhere"
+    Path(first.paths.output_dir).rename(moved)
+    folder = moved / "checkpoints"
+    resumed = make_cfg(*TINY, "logger=none", "test=false", "trainer.max_epochs=4",
+                       "callbacks.model_checkpoint.monitor=epoch",
+                       "callbacks.early_stopping.monitor=val/loss",
+                       "callbacks.early_stopping.patience=10", f"ckpt_path={folder}/last.ckpt")
+    metrics = train(resumed)
+    assert sorted(p.name for p in folder.iterdir()) == ["best.ckpt", "last.ckpt"]
+    assert read_checkpoint(folder / "best.ckpt")["epoch"] == 0
+    assert read_checkpoint(folder / "last.ckpt")["epoch"] == 3
+    assert metrics["best/epoch"] == 0
+
+
+def test_a_checkpoint_from_another_mlflow_store_resumes_in_a_new_run(make_cfg, tmp_path):
+    """A checkpoint names the MLflow run that wrote it; resumed against a store without that
+    run (another machine's), training goes on in a new run that says where it came from."""
+    train(make_cfg(*TINY, "test=false"))
+    _, first = only_run(tmp_path)
+    folder = tmp_path / "run" / "checkpoints"
+    other = f"sqlite:///{tmp_path}/other/mlflow.db"
+    (tmp_path / "other").mkdir()
+    with pytest.raises(ValueError, match=r"logger.mlflow.run_id=0123456789abcdef0123456789abcdef:"
+                                         r" no such run in the MLflow store sqlite:///"):
+        train(make_cfg(*TINY, "test=false", "trainer.max_epochs=3", f"ckpt_path={folder}/last.ckpt",
+                       f"logger.mlflow.tracking_uri={other}",
+                       "logger.mlflow.run_id=0123456789abcdef0123456789abcdef"))
+    train(make_cfg(*TINY, "test=false", "trainer.max_epochs=3", f"ckpt_path={folder}/last.ckpt",
+                   f"logger.mlflow.tracking_uri={other}"))
+    client = mlflow.MlflowClient(other)
+    (run,) = client.search_runs([client.get_experiment_by_name("train").experiment_id])
+    assert run.info.status == "FINISHED" and run.info.run_id != first.info.run_id
+    assert run.data.tags["resumed_from_run"] == first.info.run_id
+    first_client, _ = only_run(tmp_path)
+    assert len(_val_loss_steps(first_client, first.info.run_id)) == 2  # epochs 0 and 1 there,
+    assert len(_val_loss_steps(client, run.info.run_id)) == 1  # epoch 2 here: resumed

@@ -86,6 +86,16 @@ class BestAndLastCheckpoint(ModelCheckpoint):
         return super().state_key.replace(type(self).__qualname__,
                                          ModelCheckpoint.__qualname__, 1)
 
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """The state of a run whose folder was moved or copied since names the old folder, and
+        Lightning then drops the best score (the next epoch, however bad, replaced best.ckpt)
+        and the last path (it wrote last-v1.ckpt). Where the folder this callback writes in
+        holds the best checkpoint the state names, the state is read as of that folder."""
+        old = state_dict.get("dirpath")
+        if old is not None and self.dirpath is not None and old != self.dirpath:
+            state_dict = _as_of_folder(state_dict, Path(old), Path(self.dirpath))
+        super().load_state_dict(state_dict)
+
     def on_train_epoch_end(self, trainer: Any, pl_module: Any) -> None:
         super().on_train_epoch_end(trainer, pl_module)
         self._save_last_if_missed(trainer, at_epoch_end=True)
@@ -101,3 +111,18 @@ class BestAndLastCheckpoint(ModelCheckpoint):
                 and not self._should_skip_saving_checkpoint(trainer)
                 and self._should_save_on_train_epoch_end(trainer) == at_epoch_end):
             self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+
+
+def _as_of_folder(state: dict[str, Any], old: Path, new: Path) -> dict[str, Any]:
+    """ModelCheckpoint's `state` with the files it names in folder `old` named in `new`; the
+    state unchanged if `new` lacks the best checkpoint (a run continued from last.ckpt alone)."""
+    def moved(path: str | None) -> str | None:
+        return str(new / Path(path).name) if path and Path(path).parent == old else path
+
+    best = moved(state.get("best_model_path"))
+    if not best or not Path(best).is_file():
+        return state
+    return {**state, "dirpath": str(new), "best_model_path": best,
+            "last_model_path": moved(state.get("last_model_path")),
+            "kth_best_model_path": moved(state.get("kth_best_model_path")),
+            "best_k_models": {moved(k): v for k, v in (state.get("best_k_models") or {}).items()}}

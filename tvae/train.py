@@ -65,7 +65,7 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
         # go on in the run's own checkpoint folder: Lightning then restores the best score and
         # path, so best.ckpt stays the best over the whole run
         ckpt_cb.dirpath = str(Path(ckpt_path).resolve().parent)
-    logger, continued = _make_logger(cfg, model, datamodule, resume)
+    logger, continued, origin = _make_logger(cfg, model, datamodule, resume)
     # One MLflow run, kept by global rank 0; under DDP the other processes only train. Each
     # process knows its rank before `fit` from its launcher: Lightning's (one node), torchrun
     # or srun.
@@ -76,6 +76,7 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
                                          logger=logger or False, plugins=[AtomicCheckpointIO()])
         record.log_config(cfg)
         record.set_tags({"model": model.model_name, "data": datamodule.name,
+                         **({"resumed_from_run": origin} if origin else {}),
                          **(cfg.get("tags") or {})})
         log_summary_params(record, model, datamodule, resumed=continued)
         split = datamodule.split()
@@ -213,19 +214,42 @@ def _post_hoc(step: str, error: type[Exception], fit: Callable[[], Any], trainer
 
 
 def _make_logger(cfg: DictConfig, model: ForecastModule, datamodule: Any,
-                 resume: dict[str, Any] | None) -> tuple[MLFlowLogger | None, bool]:
-    """The MLflow logger, and whether it continues an existing run: `logger.mlflow.run_id`,
-    else the run that wrote the checkpoint training resumes from."""
+                 resume: dict[str, Any] | None) -> tuple[MLFlowLogger | None, bool, str | None]:
+    """The MLflow logger; whether it continues an existing run: `logger.mlflow.run_id`, else
+    the run that wrote the checkpoint training resumes from; and that run's id where it is not
+    in this store (a checkpoint from another machine): training then goes on in a new run."""
     logger_cfg = (cfg.get("logger") or {}).get("mlflow")
     if logger_cfg is None:
-        return None, False
+        return None, False, None
     run_name = cfg.get("run_name") or (
         f"{model.model_name}-{datamodule.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     )
-    prepare_store(logger_cfg.tracking_uri)
-    run_id = logger_cfg.get("run_id") or (resume or {}).get("mlflow_run_id")
+    uri = logger_cfg.tracking_uri
+    prepare_store(uri)
+    run_id, origin = logger_cfg.get("run_id"), None
+    if run_id is not None and not _run_exists(uri, run_id):
+        raise ValueError(f"logger.mlflow.run_id={run_id}: no such run in the MLflow store {uri}")
+    if run_id is None and resume is not None and resume.get("mlflow_run_id"):
+        run_id = resume["mlflow_run_id"]
+        if not _run_exists(uri, run_id):
+            log.warning("the checkpoint's MLflow run %s is not in the store %s: training goes "
+                        "on in a new run, tagged resumed_from_run", run_id, uri)
+            run_id, origin = None, resume["mlflow_run_id"]
     logger = hydra.utils.instantiate(logger_cfg, run_name=run_name, run_id=run_id)
-    return logger, run_id is not None
+    return logger, run_id is not None, origin
+
+
+def _run_exists(tracking_uri: str, run_id: str) -> bool:
+    import mlflow
+    from mlflow.exceptions import MlflowException
+
+    try:
+        mlflow.MlflowClient(tracking_uri).get_run(run_id)
+    except MlflowException as exc:
+        if exc.error_code == "RESOURCE_DOES_NOT_EXIST":
+            return False
+        raise
+    return True
 
 
 def _resume_checkpoint(ckpt_path: str | None, model: ForecastModule) -> dict[str, Any] | None:
