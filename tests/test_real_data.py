@@ -160,3 +160,40 @@ def test_real_training_saves_the_split_with_the_run(make_cfg, tmp_path):
     assert summary["flights_kept"] == 158 and summary["rate_found_hz"] == pytest.approx(100.0)
     assert run.data.metrics["data/flights_kept"] == 158
     assert run.data.metrics["data/outliers"] == 0
+
+
+def test_eval_and_calibration_refuse_flights_the_model_has_seen(make_cfg, tmp_path):
+    """A model trained with data.seed=0 scored on data.seed=1's test flights would be scored
+    on flights it trained on (and calibrated on its test flights): errors naming them. The
+    split comes from split.json in the run folder, or from the MLflow run for a checkpoint
+    kept elsewhere; the model's own split passes."""
+    import shutil
+
+    from tvae.calibration import calibrate
+    from tvae.eval import evaluate
+    from tvae.heldout import SeenFlightsError
+    from tvae.train import train
+
+    data = ["data=real", f"data.path={MPI}"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        train(make_cfg(*data, "debug=tiny", "test=false", "data.windows_per_epoch=16",
+                       "trainer.max_epochs=1"))
+    ckpt = tmp_path / "run" / "checkpoints" / "best.ckpt"
+    alone = tmp_path / "alone" / "checkpoints" / "best.ckpt"  # no split.json beside it
+    alone.parent.mkdir(parents=True)
+    shutil.copy(ckpt, alone)
+    uri = f"sqlite:///{tmp_path}/mlruns/mlflow.db"
+    quick = ["given=[10]", "latency_calls=1", "bootstrap.resamples=20", "log_to_mlflow=false",
+             f"tracking_uri={uri}"]
+    for model in (ckpt, alone):
+        with pytest.raises(SeenFlightsError, match=r"of the 32 flights scored here are the "
+                                                   r"model's train or val flights"):
+            evaluate(make_cfg(f"ckpt={model}", *data, "data.seed=1", *quick,
+                              config_name="eval"))
+    assert evaluate(make_cfg(f"ckpt={ckpt}", *data, *quick, config_name="eval"))["n_flights"]
+    with pytest.raises(SeenFlightsError, match="to fit the calibration on are the model's "
+                                               "train or test flights"):
+        calibrate(make_cfg(f"ckpt={ckpt}", *data, "data.seed=1", f"out={tmp_path / 'c.ckpt'}",
+                           config_name="calibrate"))
+    assert not (tmp_path / "c.ckpt").exists()

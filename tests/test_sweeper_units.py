@@ -15,7 +15,13 @@ from optuna.distributions import CategoricalDistribution, FloatDistribution, Int
 from optuna.trial import TrialState, create_trial
 
 from hydra_plugins.tvae_sweeper.space import SearchSpace, element
-from hydra_plugins.tvae_sweeper.sweeper import TvaeSweeper, _Processes, config_arguments
+from hydra_plugins.tvae_sweeper.sweeper import (
+    SETUP_ATTR,
+    TvaeSweeper,
+    _compare_setup,
+    _Processes,
+    config_arguments,
+)
 from tvae.sweep_job import prediction_flops
 from tvae.sweeps import StudyConfig, experimental_ok, summary
 from tvae.sweeps import main as sweeps_main
@@ -218,6 +224,25 @@ def test_job_processes_get_the_sweeps_config_flags_beyond_tvae_trains_own():
         "--config-name=mine", "--config-path=/y/conf", "--config-dir=/z/cd"]
     assert flags("train", [{"path": "pkg.conf", "schema": "pkg", "provider": "main"}]) == [
         "--config-path=pkg://pkg.conf"]
+
+
+def test_a_study_continued_with_another_setup_is_warned_about(caplog):
+    study = optuna.create_study(study_name="s")
+    params = {"a": "choice(1, 2)"}
+    _compare_setup(study, SearchSpace.parse(params, ["data=real", "trainer.max_epochs=20",
+                                                     "paths.root_dir=/a"]))
+    assert study.user_attrs[SETUP_ATTR] == ["data=real", "trainer.max_epochs=20"]
+    with caplog.at_level("WARNING"):  # another machine: where things are may differ
+        _compare_setup(study, SearchSpace.parse(params, [
+            "trainer.max_epochs=20", "data=real", "paths.root_dir=/b", "data.path=/mnt/x.csv",
+            "logger.mlflow.tracking_uri=http://h:5000", "trainer.accelerator=gpu"]))
+    assert [r for r in caplog.records if r.levelname == "WARNING"] == []
+    with caplog.at_level("WARNING"):
+        _compare_setup(study, SearchSpace.parse(params, ["data=sim", "trainer.max_epochs=20"]))
+    (record,) = [r for r in caplog.records if r.levelname == "WARNING"]
+    assert "ran its trials with the fixed overrides ['data=real'], this sweep has ['data=sim']" \
+        in record.getMessage()
+    assert study.user_attrs[SETUP_ATTR] == ["data=real", "trainer.max_epochs=20"]  # the first
 
 
 def _trial_with_run(tmp_path, mlflow_uri: str, **study_settings):

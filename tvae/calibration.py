@@ -37,6 +37,7 @@ from tvae.checkpoint import FORMAT_KEY, read_checkpoint
 from tvae.checkpointing import save_atomically
 from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
 from tvae.forecaster import flight_arrays
+from tvae.heldout import check_unseen
 from tvae.nets.tvae import TVAEConfig
 from tvae.predictor import Predictor, build_predictor
 
@@ -217,10 +218,12 @@ def calibrate_checkpoint(ckpt_path: str | Path, out: str | Path | None, flights:
     return result
 
 
-def _flights(cfg: DictConfig, config: dict[str, Any]
+def _flights(cfg: DictConfig, config: dict[str, Any], ckpt: Path
              ) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
     """cfg.data's training and validation flights, on the checkpoint's grid (else a
-    ValueError)."""
+    ValueError), checked against the model's split: τ is fitted on validation flights that
+    are neither its training nor its test flights, the anchor's ball model on flights that
+    are not its test flights."""
     silence_benign_warnings()
     dm = instantiate(cfg, "data")
     dm.setup("fit")
@@ -231,7 +234,12 @@ def _flights(cfg: DictConfig, config: dict[str, Any]
                          f"is not the model's ({config['n_steps']} steps of {config['dt']:.4g} "
                          f"s, D = {config['dim']}): give the data it was trained on (data=real, "
                          "data.horizon, data.rate_hz)")
-    return {split: flight_arrays(dm, split) for split in ("train", "val")}
+    split = dm.split()
+    if split is not None:
+        check_unseen(ckpt, split, split["val"], ("train", "test"), "to fit the calibration on")
+        if cfg.anchor.enabled:
+            check_unseen(ckpt, split, split["train"], ("test",), "to fit the anchor on")
+    return {name: flight_arrays(dm, name) for name in ("train", "val")}
 
 
 def calibrate(cfg: DictConfig) -> Calibration:
@@ -244,7 +252,7 @@ def calibrate(cfg: DictConfig) -> Calibration:
     ckpt = Path(cfg.ckpt)
     out = Path(cfg.out) if cfg.get("out") else ckpt.with_name(f"{ckpt.stem}.calibrated.ckpt")
     config, _ = tvae_parts(read_checkpoint(ckpt), str(ckpt))  # before any data is read
-    flights = _flights(cfg, config)
+    flights = _flights(cfg, config, ckpt)
     if cfg.anchor.enabled:
         from tvae.anchor import anchor_checkpoint
 

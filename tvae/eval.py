@@ -24,6 +24,7 @@ from tvae import metrics, scoring
 from tvae.checkpoint import read_checkpoint
 from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
 from tvae.forecaster import flight_arrays
+from tvae.heldout import check_unseen
 from tvae.predictor import Predictor, load_predictor
 from tvae.report import END_STEPS, markdown_table, ratio_table, write_outputs
 
@@ -170,8 +171,10 @@ def evaluate_predictor(predictor: Predictor, flights: list[tuple[np.ndarray, np.
     return summarise(score_predictor(predictor, flights, ids, cfg), predictor, cfg)
 
 
-def _flights(cfg: DictConfig) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[str]]:
-    """The test flights of cfg.data and their ids (recorded ids, else their indices)."""
+def _flights(cfg: DictConfig) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[str],
+                                        dict[str, Any] | None]:
+    """The test flights of cfg.data, their ids (recorded ids, else their indices) and the
+    data's split (None for data without ids)."""
     silence_benign_warnings()
     dm = instantiate(cfg, "data")
     dm.setup("test")
@@ -179,7 +182,13 @@ def _flights(cfg: DictConfig) -> tuple[list[tuple[np.ndarray, np.ndarray]], list
     if not flights:
         raise ValueError("the test set is empty")
     split = dm.split()
-    return flights, split["test"] if split else [str(i) for i in range(len(flights))]
+    return flights, split["test"] if split else [str(i) for i in range(len(flights))], split
+
+
+def _check_unseen(ckpt: str, run_id: str | None, cfg: DictConfig, split: dict[str, Any] | None,
+                  ids: list[str]) -> None:
+    """The test flights scored here must be none the model trained or validated on."""
+    check_unseen(ckpt, split, ids, ("train", "val"), "scored here", run_id, cfg.tracking_uri)
 
 
 def _scalar_metrics(result: dict[str, Any]) -> dict[str, float]:
@@ -227,7 +236,8 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
                          "run_id=<MLflow run id>")
     ckpt, run_id = resolve_model(refs[0], cfg.tracking_uri)
     predictor = load_predictor(ckpt)
-    flights, ids = _flights(cfg)
+    flights, ids, split = _flights(cfg)
+    _check_unseen(ckpt, run_id, cfg, split, ids)
     result = evaluate_predictor(predictor, flights, cfg, ids)
     files = write_outputs({predictor.kind: result}, Path(cfg.output_dir))
     if cfg.log_to_mlflow:
@@ -250,9 +260,10 @@ def compare(cfg: DictConfig) -> dict[str, dict]:
                          "experiment_tag=<tag> or +results.<name>=<results.json>")
     results = {name: _saved_result(path, name) for name, path in saved.items()}
     if models:
-        flights, ids = _flights(cfg)
+        flights, ids, split = _flights(cfg)
         for name, ref in models.items():
-            ckpt, _ = resolve_model(ref, cfg.tracking_uri)
+            ckpt, run_id = resolve_model(ref, cfg.tracking_uri)
+            _check_unseen(ckpt, run_id, cfg, split, ids)
             log.info("evaluating %s (%s)", name, ckpt)
             results[name] = evaluate_predictor(load_predictor(ckpt), flights, cfg, ids)
     out = Path(cfg.output_dir)
@@ -321,7 +332,7 @@ def cross_validate(cfg: DictConfig) -> dict[str, Any]:
         if trained.best_checkpoint is None:
             raise ValueError("cross-validation needs the checkpoint callback (callbacks=default)")
         predictor = load_predictor(trained.best_checkpoint)
-        flights, fold_ids = _flights(fold)
+        flights, fold_ids, _ = _flights(fold)
         parts.append(score_predictor(predictor, flights, fold_ids, settings))
     name = settings.get("name") or (cfg.get("tags") or {}).get("variant") or predictor.kind
     result = summarise(FlightEvaluation.concat(parts), predictor, settings)

@@ -47,6 +47,12 @@ log = logging.getLogger(__name__)
 DIRECTIONS = ("minimize", "maximize")
 # the trials `max_trials_total` counts: those that ran or run (failed ones are replaced)
 COUNTED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING)
+SETUP_ATTR = "setup_overrides"  # the study's: the fixed overrides of the sweep that created it
+# overrides that say where things are and how a job runs, which workers on other machines may
+# set otherwise without changing what a trial computes
+PLACEMENT = ("paths.", "logger.", "sweep_", "data.path=", "data.num_workers=",
+             "trainer.accelerator=", "trainer.devices=", "trainer.strategy=",
+             "trainer.num_nodes=")
 
 
 class SweepStoppedError(CompactHydraException, RuntimeError):
@@ -115,6 +121,7 @@ class TvaeSweeper(Sweeper):
         self._check_jobs_compose(space)
         storage = self.study_config.open_storage()
         study = self._open_study(storage)
+        _compare_setup(study, space)
         # every override and config flag of the invocation, so that each trial records how
         # to retrain it
         hydra_overrides = [o for o in self.config.hydra.overrides.hydra
@@ -327,6 +334,23 @@ class _Processes:
             proc.terminate()
         for proc, _ in self.running.values():
             proc.wait()
+
+
+def _compare_setup(study: optuna.Study, space: SearchSpace) -> None:
+    """Record the fixed overrides of the sweep that creates a study; warn when a later sweep of
+    it fixes others (another data set, epoch budget, model): its trials' values would not
+    compare with the earlier ones, and the best trial would mix setups. Placement overrides
+    (PLACEMENT) are left out."""
+    setup = sorted(o for o in space.fixed if not o.lstrip("+~").startswith(PLACEMENT))
+    recorded = study.user_attrs.get(SETUP_ATTR)
+    if recorded is None:
+        study.set_user_attr(SETUP_ATTR, setup)
+    elif recorded != setup:
+        log.warning("study %r ran its trials with the fixed overrides %s, this sweep has %s: "
+                    "their values may not compare (a study holds one setup; another one "
+                    "needs another hydra.sweeper.study_name)", study.study_name,
+                    [o for o in recorded if o not in setup] or "(no others)",
+                    [o for o in setup if o not in recorded] or "(no others)")
 
 
 def config_arguments(config: DictConfig) -> list[str]:
