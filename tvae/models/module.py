@@ -30,7 +30,7 @@ class ForecastModule(L.LightningModule):
     kind, config: the forecaster (`tvae.forecaster.KINDS`) and its config fields; `data` (the
     DataModule's `DataSpec.as_dict()`) completes the config. optimizer, scheduler: Hydra
     partials taking the parameters / the optimizer (the scheduler reduces on val/loss);
-    needed only for gradient training. val_given: observations given for val/err_*.
+    needed only for gradient training. val_given: grid steps given for val/err_*.
     init_from, refit_scaling, tracking_uri: start from a trained model (`tvae.finetune`); its
     weights are loaded when fitting starts.
 
