@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -316,6 +317,7 @@ class RealDataModule(FlightDataModule):
                               min_observations=min_observations, allow_pickle=allow_pickle)
         self.ids: dict[str, list[str]] = {}
         self._summary: dict | None = None
+        self._sha256: str | None = None
 
     def _check_gaps(self, ids: list[str], flights: list[Flight]) -> None:
         """A gap without observations longer than the horizon is no flight's (a stray row, a
@@ -380,7 +382,17 @@ class RealDataModule(FlightDataModule):
         train_val = self.ids["train_val"]
         return {"train": [train_val[i] for i in self.train_index],
                 "val": [train_val[i] for i in self.val_index], "test": self.ids["test"],
-                "source": str(self.path), "seed": self.seed}
+                "source": str(self.path), "source_sha256": self._digest(), "seed": self.seed}
+
+    def _digest(self) -> str:
+        """SHA-256 of the recordings file: the same flights wherever the file lies."""
+        if self._sha256 is None:
+            digest = hashlib.sha256()
+            with open(self.path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    digest.update(block)
+            self._sha256 = digest.hexdigest()
+        return self._sha256
 
     def load_summary(self) -> dict | None:
         return self._summary

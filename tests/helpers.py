@@ -1,6 +1,8 @@
 """Callbacks the tests plug into real configs; the MLflow run a test's training made; the
 prediction error of a predictor on flights."""
 
+import os
+import signal
 import time
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,18 @@ class FailAtEpoch(L.Callback):
         if trainer.current_epoch == self.epoch:
             raise (KeyboardInterrupt if self.interrupt else RuntimeError)(
                 f"deliberate failure at epoch {self.epoch}")
+
+
+class TerminateAtEpoch(L.Callback):
+    """Sends this process SIGTERM (what a scheduler preempting the job does) at the end of the
+    given training epoch."""
+
+    def __init__(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.current_epoch == self.epoch:
+            os.kill(os.getpid(), signal.SIGTERM)
 
 
 class PauseAtEpoch(L.Callback):

@@ -136,18 +136,31 @@ def test_a_failed_checkpoint_write_fails_the_run_and_leaves_no_partial_file(
     assert run.data.tags["best_checkpoint"] == str(folder / "best.ckpt")
 
 
+@pytest.mark.parametrize("server_down", [False, True])
 def test_a_failed_checkpoint_upload_fails_the_run_and_keeps_the_files(make_cfg, tmp_path,
-                                                                      monkeypatch):
+                                                                      monkeypatch, server_down):
     """The artifact store refuses the checkpoints at the end of a run that trained well (full,
-    unwritable, a server down): the run must not end FINISHED without them, and the caller
-    must hear where the files are."""
+    unwritable): the run must not end FINISHED without them, and the caller must hear where
+    the files are; also when the store refuses everything from then on (a server down)."""
     real_log_artifact = mlflow.MlflowClient.log_artifact
+    down = []
 
     def refusing(self, run_id, local_path, artifact_path=None):
         if artifact_path == "checkpoints":
+            down.append(server_down)
             raise OSError(errno.ENOSPC, "No space left on device")
         return real_log_artifact(self, run_id, local_path, artifact_path)
 
+    def unreachable_after_the_upload(real):
+        def call(self, *args, **kwargs):
+            if any(down):
+                raise ConnectionError("the MLflow server does not answer")
+            return real(self, *args, **kwargs)
+        return call
+
+    for name in ("set_tag", "set_terminated"):
+        monkeypatch.setattr(mlflow.MlflowClient, name,
+                            unreachable_after_the_upload(getattr(mlflow.MlflowClient, name)))
     monkeypatch.setattr(mlflow.MlflowClient, "log_artifact", refusing)
     with pytest.raises(tracking.CheckpointUploadError, match="No space left on device") as caught:
         train(make_cfg(*TINY, "trainer.max_epochs=1", "test=false"))
@@ -155,7 +168,11 @@ def test_a_failed_checkpoint_upload_fails_the_run_and_keeps_the_files(make_cfg, 
     assert f"they are on disk: {folder / 'best.ckpt'}, {folder / 'last.ckpt'}" in str(
         caught.value)
     assert read_checkpoint(folder / "best.ckpt")["epoch"] == 0  # whole, where it says
+    monkeypatch.undo()
     client, run = only_run(tmp_path)
+    if server_down:  # nothing more reached it: the run is as Lightning left it
+        assert run.info.status == "FINISHED" and "error" not in run.data.tags
+        return
     assert run.info.status == "FAILED"
     assert "could not be uploaded" in run.data.tags["error"]
     assert run.data.tags["best_checkpoint"] == str(folder / "best.ckpt")
@@ -174,6 +191,22 @@ def test_an_interrupted_run_is_killed_not_failed(make_cfg, tmp_path):
     _, run = only_run(tmp_path)
     assert run.info.status == "KILLED"
     assert run.data.tags["error"].startswith("interrupted (SystemExit")
+
+
+def test_a_run_stopped_by_sigterm_is_killed_and_exits_143(make_cfg, tmp_path):
+    """Lightning turns SIGTERM into a SystemExit without a code, so the process exited 0 and a
+    scheduler (or a sweep's slot) read a preempted run as a success."""
+    sigterm = signal.getsignal(signal.SIGTERM)
+    try:
+        with pytest.raises(SystemExit) as stopped:
+            train(make_cfg(*TINY, "trainer.max_epochs=3", "+callbacks.term.epoch=0",
+                           "+callbacks.term._target_=tests.helpers.TerminateAtEpoch"))
+    finally:
+        signal.signal(signal.SIGTERM, sigterm)
+    assert stopped.value.code == 128 + signal.SIGTERM
+    _, run = only_run(tmp_path)
+    assert run.info.status == "KILLED"
+    assert run.data.tags["error"].startswith("interrupted (SIGTERMException")
 
 
 def test_a_resume_that_cannot_work_is_a_clear_error_and_leaves_the_run_as_it_was(make_cfg,
@@ -301,3 +334,30 @@ def test_a_checkpoint_from_another_mlflow_store_resumes_in_a_new_run(make_cfg, t
     first_client, _ = only_run(tmp_path)
     assert len(_val_loss_steps(first_client, first.info.run_id)) == 2  # epochs 0 and 1 there,
     assert len(_val_loss_steps(client, run.info.run_id)) == 1  # epoch 2 here: resumed
+
+
+def test_a_moved_state_is_read_in_the_new_folder_only_for_its_own_best_checkpoint(tmp_path):
+    from tvae.checkpointing import _as_of_folder
+
+    old, new = tmp_path / "old", tmp_path / "new"
+    new.mkdir()
+    state = {"dirpath": str(old), "best_model_path": str(old / "best.ckpt"),
+             "best_model_score": torch.tensor(0.5), "last_model_path": str(old / "last.ckpt"),
+             "kth_best_model_path": str(old / "best.ckpt"),
+             "best_k_models": {str(old / "best.ckpt"): torch.tensor(0.5)}}
+
+    def best_file(path: str, score: float) -> None:
+        torch.save({"callbacks": {"ModelCheckpoint{}": {"best_model_path": path,
+                                                        "best_model_score": torch.tensor(score)}}},
+                   new / "best.ckpt")
+
+    assert _as_of_folder(state, old, new) is state  # no best.ckpt in the new folder
+    best_file(str(old / "best.ckpt"), 0.7)  # another run's best.ckpt there
+    assert _as_of_folder(state, old, new) is state
+    best_file(str(old / "best.ckpt"), 0.5)  # the state's own best, moved
+    moved = _as_of_folder(state, old, new)
+    assert moved["dirpath"] == str(new) and moved["best_model_path"] == str(new / "best.ckpt")
+    assert moved["last_model_path"] == str(new / "last.ckpt")
+    assert list(moved["best_k_models"]) == [str(new / "best.ckpt")]
+    elsewhere = {**state, "best_model_path": str(tmp_path / "a" / "best.ckpt")}
+    assert _as_of_folder(elsewhere, old, new) is elsewhere  # its best was never in `old`

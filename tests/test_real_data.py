@@ -169,6 +169,8 @@ def test_eval_and_calibration_refuse_flights_the_model_has_seen(make_cfg, tmp_pa
     kept elsewhere; the model's own split passes."""
     import shutil
 
+    from omegaconf import open_dict
+
     from tvae.calibration import calibrate
     from tvae.eval import evaluate
     from tvae.heldout import SeenFlightsError
@@ -197,3 +199,30 @@ def test_eval_and_calibration_refuse_flights_the_model_has_seen(make_cfg, tmp_pa
         calibrate(make_cfg(f"ckpt={ckpt}", *data, "data.seed=1", f"out={tmp_path / 'c.ckpt'}",
                            config_name="calibrate"))
     assert not (tmp_path / "c.ckpt").exists()
+
+    # resuming the run on another split would train on its test flights
+    with pytest.raises(SeenFlightsError, match=r"the data splits its flights otherwise than "
+                                               r"the model's run did .*its train, val, test"):
+        train(make_cfg(*data, "data.seed=1", "debug=tiny", "trainer.max_epochs=2",
+                       f"ckpt_path={tmp_path / 'run/checkpoints/last.ckpt'}"))
+
+    # the same recordings elsewhere (another machine, a copy) are known by their digest
+    copy = tmp_path / "copy.csv"
+    shutil.copy(MPI, copy)
+    with pytest.raises(SeenFlightsError, match="scored here are the model's train or val"):
+        evaluate(make_cfg(f"ckpt={ckpt}", "data=real", f"data.path={copy}", "data.seed=1",
+                          *quick, config_name="eval"))
+    # a model fine-tuned (with its own split, data.seed=1) from the first one: its test
+    # flights are seed 1's, but the pre-trained weights learned on seed 0's training flights
+    tuned = make_cfg(*data, "data.seed=1", "debug=tiny", "test=false",
+                     "data.windows_per_epoch=16", "trainer.max_epochs=1",
+                     f"model.init_from={ckpt}")
+    with open_dict(tuned):
+        tuned.paths.output_dir = str(tmp_path / "tuned")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        train(tuned)
+    with pytest.raises(SeenFlightsError, match=r"are the pre-trained model's \(model.init_from"
+                                               r"\) train or val flights"):
+        evaluate(make_cfg(f"ckpt={tmp_path / 'tuned/checkpoints/best.ckpt'}", *data,
+                          "data.seed=1", *quick, config_name="eval"))

@@ -19,10 +19,13 @@ from hydra_plugins.tvae_sweeper.sweeper import (
     SETUP_ATTR,
     TvaeSweeper,
     _compare_setup,
+    _killed_by,
     _Processes,
+    _signal_name,
     config_arguments,
 )
-from tvae.sweep_job import prediction_flops
+from tvae.checkpoint import read_checkpoint
+from tvae.sweep_job import LAST_CHECKPOINT, SweepTrial, prediction_flops
 from tvae.sweeps import StudyConfig, experimental_ok, summary
 from tvae.sweeps import main as sweeps_main
 
@@ -268,7 +271,7 @@ def test_a_slot_job_killed_by_a_signal_ends_its_run_failed_and_is_retried(tmp_pa
     slots.start(0, number=0, overrides=[])
     slots.running[0][0].send_signal(signal.SIGKILL)
     assert slots.wait() == [(0, signal.SIGKILL)]
-    assert sweeper._settle(study, storage, 0, signal.SIGKILL) == TrialState.FAIL
+    assert sweeper._settle(study, storage, 0, signal.SIGKILL) == (TrialState.FAIL, True)
     dead, retry = study.trials
     assert dead.state == TrialState.FAIL
     assert retry.state == TrialState.WAITING and retry.params == dead.params
@@ -278,8 +281,38 @@ def test_a_slot_job_killed_by_a_signal_ends_its_run_failed_and_is_retried(tmp_pa
 
     # the retry killed too: max_retries=1 is spent, so no third trial
     assert study.ask().number == 1  # the waiting retry
-    assert sweeper._settle(study, storage, 1, signal.SIGKILL) == TrialState.FAIL
+    assert sweeper._settle(study, storage, 1, signal.SIGKILL) == (TrialState.FAIL, False)
     assert len(study.trials) == 2
+
+
+def test_a_job_stopped_by_sigterm_counts_as_killed_and_any_signal_has_a_name():
+    assert _killed_by(-signal.SIGKILL) == signal.SIGKILL
+    assert _killed_by(128 + signal.SIGTERM) == signal.SIGTERM  # tvae-train's exit after SIGTERM
+    assert _killed_by(0) is None and _killed_by(1) is None
+    assert _signal_name(signal.SIGKILL) == "SIGKILL" and _signal_name(40) == "signal 40"
+
+
+@pytest.mark.parametrize(("run_id", "resumes"), [(None, True), ("another-run", False)])
+def test_a_retry_resumes_only_from_the_dead_trials_own_checkpoint(tmp_path, tiny_run, run_id,
+                                                                  resumes):
+    """The recorded last.ckpt may since hold another run's (a study continued in the same
+    sweep folder, another machine's file at that path): then the retry starts afresh instead
+    of taking over that run's weights and MLflow run."""
+    ckpt = str(tiny_run["ckpt"])
+    own = read_checkpoint(ckpt)["mlflow_run_id"]
+    config = StudyConfig("s", f"sqlite:///{tmp_path}/optuna.db")
+    storage = config.open_storage()
+    study = optuna.create_study(study_name="s", storage=storage)
+    study.add_trial(create_trial(
+        state=TrialState.WAITING, params={"a": 1},
+        distributions={"a": CategoricalDistribution([1, 2])},
+        user_attrs={LAST_CHECKPOINT: ckpt, "mlflow_run_id": run_id or own},
+        system_attrs={"failed_trial": 7, "retry_history": [7]}))
+    study.ask()  # RUNNING, as the sweeper hands it out
+    cfg = OmegaConf.create({"tags": {}, "ckpt_path": None})
+    SweepTrial(config, 0, ["val/loss"], optuna.pruners.NopPruner())._resume_retry(cfg)
+    assert cfg.ckpt_path == (ckpt if resumes else None)
+    assert cfg.tags.get("resumes_trial") == (7 if resumes else None)
 
 
 def test_a_job_that_exits_without_telling_is_failed_and_not_retried(tmp_path, tiny_run):
@@ -291,7 +324,7 @@ def test_a_job_that_exits_without_telling_is_failed_and_not_retried(tmp_path, ti
     slots = _Processes([sys.executable, "-c", "raise SystemExit(3)"], tmp_path, [], 2)
     slots.start(0, number=0, overrides=[])
     assert slots.wait() == [(0, None)]
-    assert sweeper._settle(study, storage, 0, None) == TrialState.FAIL
+    assert sweeper._settle(study, storage, 0, None) == (TrialState.FAIL, False)
     assert [t.state for t in study.trials] == [TrialState.FAIL]
     assert client.get_run(run_id).info.status == "RUNNING"
 

@@ -237,7 +237,8 @@ def test_the_pareto_sweep_scores_error_and_prediction_cost(tmp_path, monkeypatch
     storage = f"sqlite:///{tmp_path}/optuna.db"
     small = ["model.config.latent_dim=choice(16)", "sweep.hidden=choice(32, 64)",
              "sweep.hidden_2=choice(16)", "sweep.hidden_out=choice(64)"]  # replace the file's
-    sweep_here(monkeypatch, tmp_path, "hparams_search=tvae_pareto",
+    # a job config may use the trial's number (composed with it before the first trial too)
+    sweep_here(monkeypatch, tmp_path, "hparams_search=tvae_pareto", "seed=${sweep_trial}",
                *job(mlflow_uri, "sweep_pareto"), *small,
                f"hydra.sweeper.storage={storage}", "hydra.sweeper.n_trials=1",
                f"hydra.sweep.dir={tmp_path}/pareto")
@@ -248,6 +249,7 @@ def test_the_pareto_sweep_scores_error_and_prediction_cost(tmp_path, monkeypatch
     error, flops = trial.values
     assert flops == prediction_flops(trial.user_attrs["checkpoint"])
     run = runs_by_trial(mlflow_uri, "sweep_pareto")[0]
+    assert run.data.params["seed"] == "0"
     assert run.data.metrics["cost/predict_flops"] == flops
     assert 0 < error <= run.data.metrics["val/err_mean"]  # the best epoch's
     assert f"trial 0: val/err_mean={error:.6g}, cost/predict_flops={flops:.6g}" in summary(study)

@@ -37,7 +37,7 @@ from tvae.checkpoint import FORMAT_KEY, read_checkpoint
 from tvae.checkpointing import save_atomically
 from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
 from tvae.forecaster import flight_arrays
-from tvae.heldout import check_unseen
+from tvae.heldout import SeenFlightsError, check_unseen, run_split
 from tvae.nets.tvae import TVAEConfig
 from tvae.predictor import Predictor, build_predictor
 
@@ -218,12 +218,12 @@ def calibrate_checkpoint(ckpt_path: str | Path, out: str | Path | None, flights:
     return result
 
 
-def _flights(cfg: DictConfig, config: dict[str, Any], ckpt: Path
+def _flights(cfg: DictConfig, config: dict[str, Any], ckpt: Path, run_id: str | None
              ) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
     """cfg.data's training and validation flights, on the checkpoint's grid (else a
     ValueError), checked against the model's split: τ is fitted on validation flights that
     are neither its training nor its test flights, the anchor's ball model on flights that
-    are not its test flights."""
+    are not its test flights (the split from the run folder, else MLflow run `run_id`)."""
     silence_benign_warnings()
     dm = instantiate(cfg, "data")
     dm.setup("fit")
@@ -236,9 +236,14 @@ def _flights(cfg: DictConfig, config: dict[str, Any], ckpt: Path
                          "data.horizon, data.rate_hz)")
     split = dm.split()
     if split is not None:
-        check_unseen(ckpt, split, split["val"], ("train", "test"), "to fit the calibration on")
+        model_split = run_split(ckpt, run_id, cfg.paths.mlflow_uri)
+        if cfg.get("temperature") is None:  # (a τ given by hand fits nothing)
+            check_unseen(model_split, split, split["val"], ("train", "test"),
+                         "to fit the calibration on")
         if cfg.anchor.enabled:
-            check_unseen(ckpt, split, split["train"], ("test",), "to fit the anchor on")
+            check_unseen(model_split, split, split["val"], ("test",),
+                         "to fit the anchor's blend on")
+            check_unseen(model_split, split, split["train"], ("test",), "to fit the anchor on")
     return {name: flight_arrays(dm, name) for name in ("train", "val")}
 
 
@@ -251,8 +256,9 @@ def calibrate(cfg: DictConfig) -> Calibration:
         raise ValueError("give the checkpoint to calibrate: ckpt=<checkpoint path>")
     ckpt = Path(cfg.ckpt)
     out = Path(cfg.out) if cfg.get("out") else ckpt.with_name(f"{ckpt.stem}.calibrated.ckpt")
-    config, _ = tvae_parts(read_checkpoint(ckpt), str(ckpt))  # before any data is read
-    flights = _flights(cfg, config, ckpt)
+    saved = read_checkpoint(ckpt)
+    config, _ = tvae_parts(saved, str(ckpt))  # before any data is read
+    flights = _flights(cfg, config, ckpt, saved.get("mlflow_run_id"))
     if cfg.anchor.enabled:
         from tvae.anchor import anchor_checkpoint
 
@@ -274,7 +280,7 @@ def calibrate(cfg: DictConfig) -> Calibration:
 def main(cfg: DictConfig) -> float:
     try:
         return calibrate(cfg).temperature
-    except (CalibrationError, AnchorError) as exc:
+    except (CalibrationError, AnchorError, SeenFlightsError) as exc:
         raise SystemExit(f"tvae-calibrate: {exc}") from None
 
 

@@ -115,14 +115,34 @@ class BestAndLastCheckpoint(ModelCheckpoint):
 
 def _as_of_folder(state: dict[str, Any], old: Path, new: Path) -> dict[str, Any]:
     """ModelCheckpoint's `state` with the files it names in folder `old` named in `new`; the
-    state unchanged if `new` lacks the best checkpoint (a run continued from last.ckpt alone)."""
+    state unchanged unless its best checkpoint was in `old` and `new` holds that file (the
+    same best score in it: not another run's best.ckpt)."""
     def moved(path: str | None) -> str | None:
         return str(new / Path(path).name) if path and Path(path).parent == old else path
 
-    best = moved(state.get("best_model_path"))
-    if not best or not Path(best).is_file():
+    best = state.get("best_model_path")
+    if not best or Path(best).parent != old or not _holds_best(new / Path(best).name, state):
         return state
-    return {**state, "dirpath": str(new), "best_model_path": best,
+    return {**state, "dirpath": str(new), "best_model_path": moved(best),
             "last_model_path": moved(state.get("last_model_path")),
             "kth_best_model_path": moved(state.get("kth_best_model_path")),
             "best_k_models": {moved(k): v for k, v in (state.get("best_k_models") or {}).items()}}
+
+
+def _holds_best(path: Path, state: dict[str, Any]) -> bool:
+    """Whether `path` is the checkpoint whose score `state` calls the best."""
+    if not path.is_file():
+        return False
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=True).get("callbacks", {})
+    except Exception:  # not a whole checkpoint: not the one the state names
+        return False
+    score = state.get("best_model_score")
+    return any(isinstance(c, dict) and c.get("best_model_path") == state["best_model_path"]
+               and _same(c.get("best_model_score"), score) for c in saved.values())
+
+
+def _same(a: Any, b: Any) -> bool:
+    if a is None or b is None:
+        return a is b
+    return float(a) == float(b)

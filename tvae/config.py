@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import warnings
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,7 @@ def _find_config_dir() -> Path:
 
 CONFIG_DIR = str(_find_config_dir())
 TRAIN_CONFIG = "train"  # tvae-train's primary config, conf/train.yaml
+SIGTERM_EXIT = 128 + signal.SIGTERM  # tvae-train's exit status when SIGTERM stopped it
 IN_CHECKOUT = Path(CONFIG_DIR).parent == _PACKAGE.parent
 
 

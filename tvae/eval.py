@@ -24,7 +24,7 @@ from tvae import metrics, scoring
 from tvae.checkpoint import read_checkpoint
 from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
 from tvae.forecaster import flight_arrays
-from tvae.heldout import check_unseen
+from tvae.heldout import SeenFlightsError, check_unseen, run_split
 from tvae.predictor import Predictor, load_predictor
 from tvae.report import END_STEPS, markdown_table, ratio_table, write_outputs
 
@@ -188,7 +188,9 @@ def _flights(cfg: DictConfig) -> tuple[list[tuple[np.ndarray, np.ndarray]], list
 def _check_unseen(ckpt: str, run_id: str | None, cfg: DictConfig, split: dict[str, Any] | None,
                   ids: list[str]) -> None:
     """The test flights scored here must be none the model trained or validated on."""
-    check_unseen(ckpt, split, ids, ("train", "val"), "scored here", run_id, cfg.tracking_uri)
+    if split is not None:
+        check_unseen(run_split(ckpt, run_id, cfg.tracking_uri), split, ids, ("train", "val"),
+                     "scored here")
 
 
 def _scalar_metrics(result: dict[str, Any]) -> dict[str, float]:
@@ -384,12 +386,18 @@ def _tagged_runs(tracking_uri: str, tag: str) -> dict[str, str]:
 
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="eval")
 def main(cfg: DictConfig) -> float:
-    return evaluate(cfg)["error_mean"]
+    try:
+        return evaluate(cfg)["error_mean"]
+    except SeenFlightsError as exc:
+        raise SystemExit(f"tvae-eval: {exc}") from None
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="compare")
 def compare_main(cfg: DictConfig) -> None:
-    compare(cfg)
+    try:
+        compare(cfg)
+    except SeenFlightsError as exc:
+        raise SystemExit(f"tvae-compare: {exc}") from None
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="cv")

@@ -14,6 +14,7 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 SPLIT_FILE = "split.json"  # in the run folder, beside checkpoints/, and in the MLflow run
+PRETRAINED = "pretrained"  # a fine-tuning run's split: that of the model it started from
 
 
 class SeenFlightsError(ValueError):
@@ -28,15 +29,19 @@ def run_split(ckpt: str | Path, run_id: str | None = None,
     beside = Path(ckpt).resolve().parent.parent / SPLIT_FILE
     if beside.is_file():
         return _read(beside), str(beside)
-    if run_id and tracking_uri:
-        import mlflow
+    if not (run_id and tracking_uri):
+        log.info("%s: no %s of its training run found; its held-out flights are not checked",
+                 ckpt, SPLIT_FILE)
+        return None
+    import mlflow
 
-        try:
-            local = mlflow.MlflowClient(tracking_uri).download_artifacts(run_id, SPLIT_FILE)
-        except Exception:  # no such artifact (simulated data), or the store is elsewhere
-            return None
-        return _read(Path(local)), f"MLflow run {run_id}'s {SPLIT_FILE}"
-    return None
+    try:
+        local = mlflow.MlflowClient(tracking_uri).download_artifacts(run_id, SPLIT_FILE)
+    except Exception as exc:  # no such artifact (simulated data), or the store is elsewhere
+        log.info("%s: no %s in MLflow run %s, its held-out flights are not checked (%s)", ckpt,
+                 SPLIT_FILE, run_id, str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        return None
+    return _read(Path(local)), f"MLflow run {run_id}'s {SPLIT_FILE}"
 
 
 def _read(path: Path) -> dict[str, Any]:
@@ -49,32 +54,78 @@ def _read(path: Path) -> dict[str, Any]:
     return split
 
 
-def check_unseen(ckpt: str | Path, data_split: dict[str, Any] | None, used: Sequence[str],
-                 seen_as: Sequence[str], purpose: str, run_id: str | None = None,
-                 tracking_uri: str | None = None) -> None:
+def check_unseen(model_split: tuple[dict[str, Any], str] | None,
+                 data_split: dict[str, Any] | None, used: Sequence[str], seen_as: Sequence[str],
+                 purpose: str) -> None:
     """Raise SeenFlightsError if any flight id in `used` (of the data whose split is
-    `data_split`) is among the model's `seen_as` flights ("train", "val", "test") in its run's
-    split; `purpose` says what `used` is for. Flights of another recording file are not
-    compared (their ids name other flights)."""
-    if data_split is None:
+    `data_split`) is among the model's `seen_as` flights ("train", "val", "test") in its
+    run's split (`model_split`, from `run_split`), or among the flights a model it was
+    fine-tuned from learned on (its "train" and "val"); `purpose` says what `used` is for.
+    Flights of other recordings are not compared (their ids name other flights)."""
+    if data_split is None or model_split is None:
         return
-    found = run_split(ckpt, run_id, tracking_uri)
-    if found is None:
-        log.info("%s: no %s of its training run found; its held-out flights are not checked",
-                 ckpt, SPLIT_FILE)
+    split, where = model_split
+    used = set(map(str, used))
+    for level, roles in _levels(split, seen_as):
+        if not _same_recordings(level, data_split):
+            log.info("%s was made of other recordings (%s) than these (%s): not compared",
+                     where, level.get("source"), data_split.get("source"))
+            continue
+        overlap = sorted(used & {str(i) for role in roles for i in level.get(role, [])})
+        if overlap:
+            whose = "model's" if level is split else "pre-trained model's (model.init_from)"
+            raise SeenFlightsError(
+                f"{len(overlap)} of the {len(used)} flights {purpose} are the {whose} "
+                f"{' or '.join(roles)} flights ({where}), e.g. {', '.join(overlap[:5])}: give "
+                f"the data split the model was trained with (data.seed, data.test_fraction, "
+                f"data.split_file={where if where.endswith(SPLIT_FILE) else '<its split.json>'})")
+
+
+def check_same_split(model_split: tuple[dict[str, Any], str] | None,
+                     data_split: dict[str, Any] | None, what: str) -> None:
+    """Raise SeenFlightsError unless the data splits its flights as the model's run did (`what`
+    names the step: resuming a run on another split would train on its test flights)."""
+    if data_split is None or model_split is None:
         return
-    split, where = found
-    if not _same_file(split.get("source"), data_split.get("source")):
+    split, where = model_split
+    if not _same_recordings(split, data_split):
         return
-    seen = {str(i) for role in seen_as for i in split.get(role, [])}
-    overlap = sorted(set(map(str, used)) & seen)
-    if overlap:
+    changed = [role for role in ("train", "val", "test")
+               if sorted(map(str, split.get(role, []))) != sorted(map(str, data_split[role]))]
+    if changed:
         raise SeenFlightsError(
-            f"{len(overlap)} of the {len(used)} flights {purpose} are the model's "
-            f"{' or '.join(seen_as)} flights ({where}), e.g. {', '.join(overlap[:5])}: give "
-            f"the data split the model was trained with (data.seed, data.test_fraction, "
-            f"data.split_file={where if where.endswith(SPLIT_FILE) else '<its split.json>'})")
+            f"{what}: the data splits its flights otherwise than the model's run did ({where}): "
+            f"its {', '.join(changed)} flights differ; give the data settings it was trained "
+            f"with (data.seed, data.test_fraction, data.val_fraction, data.split_file)")
 
 
-def _same_file(a: Any, b: Any) -> bool:
-    return a is not None and b is not None and Path(str(a)).resolve() == Path(str(b)).resolve()
+def _levels(split: dict[str, Any], seen_as: Sequence[str]):
+    """The split and those of the models it was fine-tuned from, each with the roles that
+    count as seen: `seen_as` for the model itself, the flights a pre-trained one learned on."""
+    yield split, tuple(seen_as)
+    learned = tuple(r for r in seen_as if r in ("train", "val"))
+    level = split.get(PRETRAINED)
+    while isinstance(level, dict):
+        if learned:
+            yield level, learned
+        level = level.get(PRETRAINED)
+
+
+def _same_recordings(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """The same recordings file: by content digest where both splits have one, else by path."""
+    if a.get("source_sha256") and b.get("source_sha256"):
+        return a["source_sha256"] == b["source_sha256"]
+    x, y = a.get("source"), b.get("source")
+    return x is not None and y is not None and Path(str(x)).resolve() == Path(str(y)).resolve()
+
+
+def pretrained_split(init_from: str | None, tracking_uri: str | None) -> dict[str, Any] | None:
+    """The split of the model a fine-tuning run starts from (`model.init_from`), to keep in
+    the run's own split.json; None without one or where it has none (simulated data)."""
+    if not init_from:
+        return None
+    from tvae.eval import resolve_model
+
+    path, run_id = resolve_model(init_from, tracking_uri or "")
+    found = run_split(path, run_id, tracking_uri)
+    return found[0] if found else None

@@ -75,17 +75,23 @@ class TrialCallback(L.Callback):
         self.trial = trial
         self.monitor = monitor
         self.mlflow: MLFlowLogger | None = None
+        self._last = ""
 
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
         if self.mlflow is None and isinstance(trainer.logger, MLFlowLogger):
             self.mlflow = trainer.logger
             self.trial.set_user_attr("mlflow_run_id", self.mlflow.run_id)
 
-    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+    def _record_last(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """The last checkpoint written so far, as ModelCheckpoint names it (last-v1.ckpt where
+        the folder held another run's last.ckpt): the file a retry resumes from."""
         ckpt = trainer.checkpoint_callback
-        if isinstance(ckpt, ModelCheckpoint) and ckpt.save_last and ckpt.dirpath:
-            last = Path(ckpt.dirpath) / f"{ckpt.CHECKPOINT_NAME_LAST}{ckpt.FILE_EXTENSION}"
-            self.trial.set_user_attr(LAST_CHECKPOINT, str(last.resolve()))
+        path = ckpt.last_model_path if isinstance(ckpt, ModelCheckpoint) else ""
+        if path and path != self._last:
+            self._last = path
+            self.trial.set_user_attr(LAST_CHECKPOINT, str(Path(path).resolve()))
+
+    on_train_epoch_start = on_train_end = _record_last
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if self.monitor is None or trainer.sanity_checking:
@@ -174,8 +180,8 @@ class SweepTrial:
     def _resume_retry(self, cfg: DictConfig) -> None:
         """A retry of a trial whose job died goes on from that job's last checkpoint (which
         also continues its MLflow run), unless the job sets `ckpt_path` itself; without a
-        readable checkpoint here (not trained that far, another machine's disk) it starts
-        afresh."""
+        readable checkpoint here (not trained that far, another machine's disk) or with one
+        that another run wrote there since, it starts afresh."""
         frozen = self.storage.get_trial(self.trial_id)
         history = frozen.system_attrs.get("retry_history")
         path = frozen.user_attrs.get(LAST_CHECKPOINT)
@@ -184,7 +190,11 @@ class SweepTrial:
         try:
             if path is None:
                 raise FileNotFoundError("its job saved no checkpoint")
-            read_checkpoint(path)  # whole and a tvae checkpoint (train checks the model)
+            # whole and a tvae checkpoint (train checks the model), of the dead job's run
+            run_id = read_checkpoint(path).get("mlflow_run_id")
+            if run_id != frozen.user_attrs.get("mlflow_run_id"):
+                raise ValueError(f"{path} is MLflow run {run_id}'s, not the dead trial's "
+                                 f"{frozen.user_attrs.get('mlflow_run_id')}")
         except (OSError, ValueError) as exc:
             log.warning("trial %d retries trial %d from the start: %s", self.number,
                         history[-1], exc)

@@ -129,7 +129,8 @@ class StaleTrial:
             self.retry = RetryHeartbeatStaleTrialCallback(max_retry=max_retries)
 
     def __call__(self, study: optuna.Study, trial: FrozenTrial,
-                 why: str = "was stale (its job died)") -> None:
+                 why: str = "was stale (its job died)") -> bool:
+        """End the dead trial's MLflow run, queue its retry; whether it was queued."""
         run_id = trial.user_attrs.get("mlflow_run_id")
         if run_id and self.tracking_uri:
             import mlflow  # 2 s to import, and only needed once a job has died
@@ -148,6 +149,7 @@ class StaleTrial:
                     f", not retried (max_retries={self.max_retries})")
         if again:
             self.retry(study, trial)
+        return again
 
 
 class Heartbeat:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -17,6 +18,7 @@ from tvae.runs import HEARTBEAT_S, HEARTBEAT_TAG
 if TYPE_CHECKING:
     from mlflow.entities import Run
 
+log = logging.getLogger(__name__)
 ERROR_TAG = "error"  # why a FAILED or KILLED run ended
 
 
@@ -162,8 +164,13 @@ class RunRecord:
         reason = "; ".join(f"{type(e).__name__}: {e}" for e in (error, upload) if e)[:2000]
         # Lightning turns Ctrl-C into SystemExit(1); SIGTERM is a SystemExit too
         killed = isinstance(error, KeyboardInterrupt | SystemExit)
-        client.set_tag(self.run_id, ERROR_TAG, f"interrupted ({reason})" if killed else reason)
-        client.set_terminated(self.run_id, "KILLED" if killed else "FAILED")
+        try:
+            client.set_tag(self.run_id, ERROR_TAG, f"interrupted ({reason})" if killed else reason)
+            client.set_terminated(self.run_id, "KILLED" if killed else "FAILED")
+        except Exception as exc:  # a store that is down: the error that propagates must
+            # still be the run's own (the caller re-raises it), or the upload's, naming the files
+            log.warning("MLflow run %s could not be ended %s: %s", self.run_id,
+                        "KILLED" if killed else "FAILED", exc)
         if error is None:  # the run itself went well: its caller must still hear of this
             raise upload
 
@@ -173,7 +180,8 @@ class RunRecord:
         try:
             self.log_checkpoints(ckpt)
         except Exception as exc:
-            files = [p for p in (ckpt.best_model_path, ckpt.last_model_path) if p] if ckpt else []
+            files = [p for p in dict.fromkeys((ckpt.best_model_path, ckpt.last_model_path))
+                     if p and Path(p).is_file()] if ckpt else []
             upload = CheckpointUploadError(
                 f"the checkpoints could not be uploaded to MLflow run {self.run_id} "
                 f"({type(exc).__name__}: {exc}); they are on disk: {', '.join(files)}")

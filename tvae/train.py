@@ -19,12 +19,26 @@ import lightning as L
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_only
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig
 
 from tvae.checkpoint import check_resumable, read_checkpoint
 from tvae.checkpointing import AtomicCheckpointIO
-from tvae.config import CONFIG_DIR, TRAIN_CONFIG, instantiate, silence_benign_warnings
+from tvae.config import (
+    CONFIG_DIR,
+    SIGTERM_EXIT,
+    TRAIN_CONFIG,
+    instantiate,
+    silence_benign_warnings,
+)
 from tvae.forecaster import FlightData, build_forecaster, flight_arrays
+from tvae.heldout import (
+    PRETRAINED,
+    SPLIT_FILE,
+    check_same_split,
+    pretrained_split,
+    run_split,
+)
 from tvae.models import ForecastModule
 from tvae.nets.tvae import TVAEConfig
 from tvae.run_summary import log_headline_metrics, log_summary_params
@@ -60,7 +74,7 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
     ] + list(extra_callbacks)
     ckpt_cb = next((c for c in callbacks if isinstance(c, ModelCheckpoint)), None)
     ckpt_path = cfg.get("ckpt_path")
-    resume = _resume_checkpoint(ckpt_path, model)
+    resume = _resume_checkpoint(ckpt_path, model, datamodule.split())
     if resume is not None and ckpt_cb is not None:
         # go on in the run's own checkpoint folder: Lightning then restores the best score and
         # path, so best.ckpt stays the best over the whole run
@@ -81,7 +95,12 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
         log_summary_params(record, model, datamodule, resumed=continued)
         split = datamodule.split()
         if split is not None and rank_zero:  # held-out flights, to evaluate on the same ones
-            record.log_split(split, Path(cfg.paths.output_dir) / "split.json")
+            model_cfg = cfg.get("model") or {}
+            pretrained = pretrained_split(model_cfg.get("init_from"),
+                                          model_cfg.get("tracking_uri"))
+            if pretrained is not None:  # what the weights it starts from learned on
+                split = {**split, PRETRAINED: pretrained}
+            record.log_split(split, Path(cfg.paths.output_dir) / SPLIT_FILE)
         load_summary = datamodule.load_summary()
         if load_summary is not None:  # what was read from the recordings, repaired and dropped
             record.log_load_summary(load_summary)
@@ -112,6 +131,8 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
                                 str(Path(best).resolve()) if best else None)
     except BaseException as exc:  # also Ctrl-C and SIGTERM: the run gets its true status
         record.close(ckpt_cb, exc)
+        if isinstance(exc, SIGTERMException):  # Lightning's, with no exit code: 0 said success
+            raise SystemExit(SIGTERM_EXIT) from exc
         raise
     record.close(ckpt_cb, None)
     return result
@@ -228,7 +249,8 @@ def _make_logger(cfg: DictConfig, model: ForecastModule, datamodule: Any,
     prepare_store(uri)
     run_id, origin = logger_cfg.get("run_id"), None
     if run_id is not None and not _run_exists(uri, run_id):
-        raise ValueError(f"logger.mlflow.run_id={run_id}: no such run in the MLflow store {uri}")
+        raise ValueError(f"logger.mlflow.run_id={run_id}: no such run in the MLflow store {uri} "
+                         f"(or it was deleted)")
     if run_id is None and resume is not None and resume.get("mlflow_run_id"):
         run_id = resume["mlflow_run_id"]
         if not _run_exists(uri, run_id):
@@ -240,21 +262,25 @@ def _make_logger(cfg: DictConfig, model: ForecastModule, datamodule: Any,
 
 
 def _run_exists(tracking_uri: str, run_id: str) -> bool:
+    """Whether the store holds the run, and not in its trash (deleted)."""
     import mlflow
     from mlflow.exceptions import MlflowException
 
     try:
-        mlflow.MlflowClient(tracking_uri).get_run(run_id)
+        run = mlflow.MlflowClient(tracking_uri).get_run(run_id)
     except MlflowException as exc:
         if exc.error_code == "RESOURCE_DOES_NOT_EXIST":
             return False
         raise
-    return True
+    return run.info.lifecycle_stage != "deleted"
 
 
-def _resume_checkpoint(ckpt_path: str | None, model: ForecastModule) -> dict[str, Any] | None:
+def _resume_checkpoint(ckpt_path: str | None, model: ForecastModule,
+                       split: dict[str, Any] | None) -> dict[str, Any] | None:
     """The checkpoint training resumes from (None: a fresh start), checked to hold the
-    configured model before any MLflow run is touched."""
+    configured model, and for recorded data to go on with the flights its run trained on (the
+    data's `split`; another one would train on its test flights), before any MLflow run is
+    touched."""
     if ckpt_path is None:
         return None
     if not Path(ckpt_path).is_file():
@@ -263,6 +289,7 @@ def _resume_checkpoint(ckpt_path: str | None, model: ForecastModule) -> dict[str
         raise ValueError(f"ckpt_path={ckpt_path}: a {model.kind} model is fitted in one go, so "
                          "there is no training to resume; run without ckpt_path")
     ckpt = read_checkpoint(ckpt_path)
+    check_same_split(run_split(ckpt_path), split, f"ckpt_path={ckpt_path}")
     check_resumable(ckpt_path, ckpt, model.hparams)
     return ckpt
 

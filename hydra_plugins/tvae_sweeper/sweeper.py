@@ -33,7 +33,7 @@ from omegaconf import DictConfig, OmegaConf
 from optuna.trial import TrialState
 
 from hydra_plugins.tvae_sweeper.space import SearchSpace, element
-from tvae.config import CONFIG_DIR, TRAIN_CONFIG
+from tvae.config import CONFIG_DIR, SIGTERM_EXIT, TRAIN_CONFIG
 from tvae.sweeps import (
     Heartbeat,
     StudyConfig,
@@ -132,12 +132,12 @@ class TvaeSweeper(Sweeper):
             else _Processes([*_this_program(), *flags], Path(str(self.config.hydra.sweep.dir)),
                             hydra_overrides, self.n_jobs))
         in_flight: dict[int, int] = {}  # trial number -> trial id
-        asked = failed = 0
+        asked = failed = retries = 0  # retries: of this sweep's killed jobs, run on top
         over_budget = False
         with Heartbeat(storage, self.study_config.heartbeat_interval) as heartbeat:
             try:
                 while True:
-                    while (len(in_flight) < self.n_jobs and asked < self.n_trials
+                    while (len(in_flight) < self.n_jobs and asked < self.n_trials + retries
                            and not over_budget and not self._study_full(study)):
                         with experimental_ok():  # a worker that died since: fail, retry
                             optuna.storages.fail_stale_trials(study)
@@ -153,8 +153,9 @@ class TvaeSweeper(Sweeper):
                         break
                     for number, killed_by in jobs.wait():
                         heartbeat.discard(in_flight.pop(number))
-                        state = self._settle(study, storage, number, killed_by)
+                        state, retried = self._settle(study, storage, number, killed_by)
                         failed += state == TrialState.FAIL
+                        retries += retried
                         over_budget = failed > self.max_failure_rate * self.n_trials
             finally:
                 jobs.stop()
@@ -176,9 +177,9 @@ class TvaeSweeper(Sweeper):
         assert self.hydra_context is not None and self.config is not None
         for params in space.probes():
             overrides = space.overrides(params)
-            try:
+            try:  # as jobs.start gives it, `sweep_trial` included (a config may use it)
                 check_run_config(self.hydra_context.config_loader.load_sweep_config(
-                    self.config, overrides))
+                    self.config, [*overrides, "+sweep_trial=0"]))
             except Exception as exc:
                 raise SweepError(f"the sweep's job with {' '.join(overrides)} cannot be "
                                  f"composed, so no trial would run: {exc}") from None
@@ -245,22 +246,24 @@ class TvaeSweeper(Sweeper):
         return trial
 
     def _settle(self, study: optuna.Study, storage: optuna.storages.RDBStorage,
-                number: int, killed_by: int | None = None) -> TrialState:
-        """The trial's final state; FAIL for one whose job ended without telling: it crashed
-        before training, or a signal killed its process (`killed_by`, e.g. SIGKILL from the
-        OOM killer). A killed job died like a stale trial's: its MLflow run is ended FAILED and
-        the trial retried (`StudyConfig.dead_trial`)."""
+                number: int, killed_by: int | None = None) -> tuple[TrialState, bool]:
+        """The trial's final state, and whether its retry was queued; FAIL for one whose job
+        ended without telling: it crashed before training, or a signal killed its process
+        (`killed_by`, e.g. SIGKILL from the OOM killer, SIGTERM from a scheduler). A killed job
+        died like a stale trial's: its MLflow run is ended FAILED and the trial retried
+        (`StudyConfig.dead_trial`), in this sweep, on top of its n_trials."""
         frozen = storage.get_trial(self.study_config.trial_id(storage, number))
+        retried = False
         if frozen.state == TrialState.RUNNING:
-            died = "" if killed_by is None else f" ({signal.Signals(killed_by).name} killed it)"
+            died = "" if killed_by is None else f" ({_signal_name(killed_by)} killed it)"
             log.error("trial %d: its job ended without telling Optuna how%s: marked FAIL",
                       number, died)
             frozen = study.tell(number, state=TrialState.FAIL, skip_if_finished=True)
             if killed_by is not None:
-                self.study_config.dead_trial()(study, frozen, f"was killed by "
-                                               f"{signal.Signals(killed_by).name}")
+                retried = self.study_config.dead_trial()(
+                    study, frozen, f"was killed by {_signal_name(killed_by)}")
         log.info("trial %d: %s %s", number, frozen.state.name, frozen.values or "")
-        return frozen.state
+        return frozen.state, retried
 
 
 class _InProcess:
@@ -325,7 +328,7 @@ class _Processes:
                     if proc.returncode:
                         log.error("trial %d: its job exited with %d, see %s", number,
                                   proc.returncode, output)
-                    ended.append((number, -proc.returncode if proc.returncode < 0 else None))
+                    ended.append((number, _killed_by(proc.returncode)))
                 return ended
             time.sleep(0.2)
 
@@ -334,6 +337,21 @@ class _Processes:
             proc.terminate()
         for proc, _ in self.running.values():
             proc.wait()
+
+
+def _killed_by(returncode: int) -> int | None:
+    """The signal that ended a job process: a negative return code, or tvae-train's exit
+    status after SIGTERM (Lightning catches that signal in training: the run ends KILLED)."""
+    if returncode < 0:
+        return -returncode
+    return signal.SIGTERM if returncode == SIGTERM_EXIT else None
+
+
+def _signal_name(number: int) -> str:
+    try:
+        return signal.Signals(number).name
+    except ValueError:  # a real-time signal has no name
+        return f"signal {number}"
 
 
 def _compare_setup(study: optuna.Study, space: SearchSpace) -> None:
