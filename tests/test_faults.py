@@ -361,3 +361,6 @@ def test_a_moved_state_is_read_in_the_new_folder_only_for_its_own_best_checkpoin
     assert list(moved["best_k_models"]) == [str(new / "best.ckpt")]
     elsewhere = {**state, "best_model_path": str(tmp_path / "a" / "best.ckpt")}
     assert _as_of_folder(elsewhere, old, new) is elsewhere  # its best was never in `old`
+    # moved twice: best.ckpt still names the folder it was written in, before `old`
+    best_file(str(tmp_path / "first" / "best.ckpt"), 0.5)
+    assert _as_of_folder(state, old, new)["best_model_path"] == str(new / "best.ckpt")

@@ -198,6 +198,11 @@ def test_eval_and_calibration_refuse_flights_the_model_has_seen(make_cfg, tmp_pa
                                                "train or test flights"):
         calibrate(make_cfg(f"ckpt={ckpt}", *data, "data.seed=1", f"out={tmp_path / 'c.ckpt'}",
                            config_name="calibrate"))
+    with pytest.raises(SeenFlightsError, match="to fit the anchor's blend on are the model's "
+                                               "train or test flights"):
+        calibrate(make_cfg(f"ckpt={ckpt}", *data, "data.seed=1", "temperature=1.0",
+                           "anchor.enabled=true", f"out={tmp_path / 'c.ckpt'}",
+                           config_name="calibrate"))
     assert not (tmp_path / "c.ckpt").exists()
 
     # resuming the run on another split would train on its test flights
@@ -226,3 +231,23 @@ def test_eval_and_calibration_refuse_flights_the_model_has_seen(make_cfg, tmp_pa
                                                r"\) train or val flights"):
         evaluate(make_cfg(f"ckpt={tmp_path / 'tuned/checkpoints/best.ckpt'}", *data,
                           "data.seed=1", *quick, config_name="eval"))
+
+
+def test_an_edited_recordings_file_is_still_the_same_recordings():
+    """Its digest changed (a stray row dropped), its path and flight ids did not: still
+    checked; a copy elsewhere is known by its digest."""
+    from tvae.heldout import SeenFlightsError, check_same_split, check_unseen
+
+    model = ({"train": ["a", "b"], "val": ["c"], "test": ["d"], "source": "/data/rec.csv",
+              "source_sha256": "old"}, "/runs/1/split.json")
+    edited = {"train": ["a"], "val": ["c"], "test": ["b", "d"], "source": "/data/rec.csv",
+              "source_sha256": "new"}
+    with pytest.raises(SeenFlightsError, match="1 of the 2 flights scored here"):
+        check_unseen(model, edited, edited["test"], ("train", "val"), "scored here")
+    with pytest.raises(SeenFlightsError, match="its train, test flights differ"):
+        check_same_split(model, edited, "ckpt_path=x")
+    copy = {**edited, "source": "/elsewhere/copy.csv", "source_sha256": "old"}
+    with pytest.raises(SeenFlightsError):
+        check_unseen(model, copy, copy["test"], ("train", "val"), "scored here")
+    other = {**edited, "source": "/elsewhere/other.csv"}  # other recordings: ids name others
+    check_unseen(model, other, other["test"], ("train", "val"), "scored here")

@@ -315,6 +315,29 @@ def test_a_retry_resumes_only_from_the_dead_trials_own_checkpoint(tmp_path, tiny
     assert cfg.tags.get("resumes_trial") == (7 if resumes else None)
 
 
+def test_a_retry_that_cannot_resume_on_its_split_starts_afresh(tmp_path):
+    """With `data.seed=${sweep_trial}` a retry splits the flights otherwise than the dead job
+    did: resuming is refused before any run is touched, and the retry trains from the start."""
+    from tvae.heldout import SeenFlightsError
+
+    config = StudyConfig("s", f"sqlite:///{tmp_path}/optuna.db")
+    optuna.create_study(study_name="s", storage=config.open_storage()).ask()
+    job = SweepTrial(config, 0, ["val/loss"], optuna.pruners.NopPruner())
+    calls = []
+
+    def train(cfg, callbacks):
+        calls.append(cfg.ckpt_path)
+        if cfg.ckpt_path is not None:
+            raise SeenFlightsError("ckpt_path=x: the data splits its flights otherwise")
+        return "trained"
+
+    cfg = OmegaConf.create({"tags": {"resumes_trial": 3}, "ckpt_path": "x"})
+    assert job._train(cfg, train, None, resumed=True) == "trained"
+    assert calls == ["x", None] and "resumes_trial" not in cfg.tags
+    with pytest.raises(SeenFlightsError):  # a ckpt_path the job was given: its error stands
+        job._train(OmegaConf.create({"tags": {}, "ckpt_path": "x"}), train, None, resumed=False)
+
+
 def test_a_job_that_exits_without_telling_is_failed_and_not_retried(tmp_path, tiny_run):
     """An exit code (a crash before training, a config error) is no death: retrying would fail
     the same way, and its MLflow run, if any, is the job's own to end."""

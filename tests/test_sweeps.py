@@ -212,6 +212,29 @@ def test_failing_trials_are_fail_and_the_sweep_goes_on_within_the_budget(
     assert [t.state.name for t in study.trials[3:]] == ["FAIL", "WAITING"]
 
 
+def test_a_sweep_stopped_by_sigterm_queues_its_trials_retry(tmp_path, monkeypatch, mlflow_uri):
+    """A scheduler preempting an in-process sweep (n_jobs=1): SIGTERM reaches the trial's
+    training, the process exits 143, the trial is FAIL with its retry queued for the next sweep
+    (a SIGKILL would have left it stale, then retried), its MLflow run stays KILLED."""
+    storage = f"sqlite:///{tmp_path}/optuna.db"
+    sigterm = signal.getsignal(signal.SIGTERM)
+    try:
+        with pytest.raises(SystemExit) as stopped:
+            sweep_here(monkeypatch, tmp_path, "hparams_search=hopeless", TEST_SWEEPS,
+                       *job(mlflow_uri, "sweep_sigterm"), f"hydra.sweeper.storage={storage}",
+                       "hydra.sweeper.max_retries=1", f"hydra.sweep.dir={tmp_path}/sweep",
+                       "+callbacks.term._target_=tests.helpers.TerminateAtEpoch",
+                       "+callbacks.term.epoch=0")
+    finally:
+        signal.signal(signal.SIGTERM, sigterm)
+    assert stopped.value.code == 128 + signal.SIGTERM
+    dead, retry = optuna.load_study(study_name="hopeless", storage=storage).trials
+    assert dead.state == TrialState.FAIL and retry.state == TrialState.WAITING
+    assert retry.params == dead.params and retry.system_attrs["retry_history"] == [0]
+    run = mlflow.MlflowClient(mlflow_uri).get_run(dead.user_attrs["mlflow_run_id"])
+    assert run.info.status == "KILLED"
+
+
 @pytest.mark.parametrize(("sweep", "message"), [
     ("model=choice(tvae, tvea)", "model=tvea cannot be composed, so no trial would run: In "
                                  "'train': Could not find 'model/tvea'"),

@@ -241,7 +241,7 @@ def _flights(cfg: DictConfig, config: dict[str, Any], ckpt: Path, run_id: str | 
             check_unseen(model_split, split, split["val"], ("train", "test"),
                          "to fit the calibration on")
         if cfg.anchor.enabled:
-            check_unseen(model_split, split, split["val"], ("test",),
+            check_unseen(model_split, split, split["val"], ("train", "test"),
                          "to fit the anchor's blend on")
             check_unseen(model_split, split, split["train"], ("test",), "to fit the anchor on")
     return {name: flight_arrays(dm, name) for name in ("train", "val")}

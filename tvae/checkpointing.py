@@ -130,7 +130,9 @@ def _as_of_folder(state: dict[str, Any], old: Path, new: Path) -> dict[str, Any]
 
 
 def _holds_best(path: Path, state: dict[str, Any]) -> bool:
-    """Whether `path` is the checkpoint whose score `state` calls the best."""
+    """Whether `path` is the checkpoint whose score `state` calls the best: its own state
+    names a file of that name with that score (in the folder it was written in, which may
+    be neither `state`'s nor `path`'s after moves)."""
     if not path.is_file():
         return False
     try:
@@ -138,7 +140,8 @@ def _holds_best(path: Path, state: dict[str, Any]) -> bool:
     except Exception:  # not a whole checkpoint: not the one the state names
         return False
     score = state.get("best_model_score")
-    return any(isinstance(c, dict) and c.get("best_model_path") == state["best_model_path"]
+    name = Path(state["best_model_path"]).name
+    return any(isinstance(c, dict) and Path(str(c.get("best_model_path"))).name == name
                and _same(c.get("best_model_score"), score) for c in saved.values())
 
 

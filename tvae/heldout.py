@@ -21,13 +21,13 @@ class SeenFlightsError(ValueError):
     """Flights held out from a model are used where it saw them, or the other way round."""
 
 
-def run_split(ckpt: str | Path, run_id: str | None = None,
+def run_split(ckpt: str | Path | None, run_id: str | None = None,
               tracking_uri: str | None = None) -> tuple[dict[str, Any], str] | None:
     """The split of the run that wrote `ckpt` and where it was found: split.json in the run
-    folder (<run>/checkpoints/<ckpt>), else the MLflow run's artifact; None if neither is at
-    hand (a checkpoint copied on its own, simulated data)."""
-    beside = Path(ckpt).resolve().parent.parent / SPLIT_FILE
-    if beside.is_file():
+    folder (<run>/checkpoints/<ckpt>), else MLflow run `run_id`'s artifact; None if neither is
+    at hand (a checkpoint copied on its own, simulated data)."""
+    beside = None if ckpt is None else Path(ckpt).resolve().parent.parent / SPLIT_FILE
+    if beside is not None and beside.is_file():
         return _read(beside), str(beside)
     if not (run_id and tracking_uri):
         log.info("%s: no %s of its training run found; its held-out flights are not checked",
@@ -68,8 +68,8 @@ def check_unseen(model_split: tuple[dict[str, Any], str] | None,
     used = set(map(str, used))
     for level, roles in _levels(split, seen_as):
         if not _same_recordings(level, data_split):
-            log.info("%s was made of other recordings (%s) than these (%s): not compared",
-                     where, level.get("source"), data_split.get("source"))
+            log.warning("%s was made of other recordings (%s) than these (%s): their flights "
+                        "are not compared", where, level.get("source"), data_split.get("source"))
             continue
         overlap = sorted(used & {str(i) for role in roles for i in level.get(role, [])})
         if overlap:
@@ -89,6 +89,8 @@ def check_same_split(model_split: tuple[dict[str, Any], str] | None,
         return
     split, where = model_split
     if not _same_recordings(split, data_split):
+        log.warning("%s: the model's run read other recordings (%s) than these (%s)", what,
+                    split.get("source"), data_split.get("source"))
         return
     changed = [role for role in ("train", "val", "test")
                if sorted(map(str, split.get(role, []))) != sorted(map(str, data_split[role]))]
@@ -112,9 +114,10 @@ def _levels(split: dict[str, Any], seen_as: Sequence[str]):
 
 
 def _same_recordings(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    """The same recordings file: by content digest where both splits have one, else by path."""
-    if a.get("source_sha256") and b.get("source_sha256"):
-        return a["source_sha256"] == b["source_sha256"]
+    """The same recordings: the same content (a copy elsewhere), or the same file (edited since,
+    e.g. a stray row dropped: its ids still name the same flights)."""
+    if a.get("source_sha256") and a.get("source_sha256") == b.get("source_sha256"):
+        return True
     x, y = a.get("source"), b.get("source")
     return x is not None and y is not None and Path(str(x)).resolve() == Path(str(y)).resolve()
 
@@ -124,8 +127,11 @@ def pretrained_split(init_from: str | None, tracking_uri: str | None) -> dict[st
     the run's own split.json; None without one or where it has none (simulated data)."""
     if not init_from:
         return None
-    from tvae.eval import resolve_model
+    if Path(init_from).is_file():
+        from tvae.checkpoint import read_checkpoint
 
-    path, run_id = resolve_model(init_from, tracking_uri or "")
-    found = run_split(path, run_id, tracking_uri)
+        found = run_split(init_from, read_checkpoint(init_from).get("mlflow_run_id"),
+                          tracking_uri)
+    else:  # an MLflow run id: its split.json artifact (Pretrained.load fetches the weights)
+        found = run_split(None, init_from, tracking_uri)
     return found[0] if found else None

@@ -27,6 +27,7 @@ from optuna.trial import TrialState
 
 from hydra_plugins.tvae_sweeper.config import TvaeSweeperConf
 from tvae.checkpoint import read_checkpoint
+from tvae.heldout import SeenFlightsError
 from tvae.sweeps import STATES, Heartbeat, StudyConfig, make_pruner
 
 log = logging.getLogger(__name__)
@@ -157,13 +158,13 @@ class SweepTrial:
         with open_dict(cfg):
             cfg.tags = {**(cfg.get("tags") or {}), "study": self.study.study_name,
                         "trial": self.number}
-        self._resume_retry(cfg)
+        resumed = self._resume_retry(cfg)
         trial = optuna.Trial(self.study, self.trial_id)
         tracker = TrialCallback(trial, self.objectives[0] if len(self.objectives) == 1 else None)
         with Heartbeat(self.storage, self.heartbeat_interval) as heartbeat:
             heartbeat.add(self.trial_id)
             try:
-                result = train(cfg, [tracker])
+                result = self._train(cfg, train, tracker, resumed)
                 values = [self._objective(name, result, tracker) for name in self.objectives]
             except optuna.TrialPruned as pruned:
                 log.info("trial %d: %s", self.number, pruned)
@@ -177,7 +178,22 @@ class SweepTrial:
             self._finish(tracker, values=values)
         return values[0] if len(values) == 1 else values
 
-    def _resume_retry(self, cfg: DictConfig) -> None:
+    def _train(self, cfg: DictConfig, train: TrainFn, tracker: TrialCallback,
+               resumed: bool) -> TrainingOutcome:
+        """`train`; a resumed retry whose data splits its flights otherwise than the dead
+        job's (`data.seed=${sweep_trial}`) starts afresh (the refusal comes before any run)."""
+        try:
+            return train(cfg, [tracker])
+        except SeenFlightsError as exc:
+            if not resumed:
+                raise
+            log.warning("trial %d cannot resume: %s; it starts afresh", self.number, exc)
+        with open_dict(cfg):
+            cfg.ckpt_path = None
+            cfg.tags.pop("resumes_trial")
+        return train(cfg, [tracker])
+
+    def _resume_retry(self, cfg: DictConfig) -> bool:
         """A retry of a trial whose job died goes on from that job's last checkpoint (which
         also continues its MLflow run), unless the job sets `ckpt_path` itself; without a
         readable checkpoint here (not trained that far, another machine's disk) or with one
@@ -186,7 +202,7 @@ class SweepTrial:
         history = frozen.system_attrs.get("retry_history")
         path = frozen.user_attrs.get(LAST_CHECKPOINT)
         if not history or cfg.get("ckpt_path") is not None:
-            return
+            return False
         try:
             if path is None:
                 raise FileNotFoundError("its job saved no checkpoint")
@@ -198,12 +214,13 @@ class SweepTrial:
         except (OSError, ValueError) as exc:
             log.warning("trial %d retries trial %d from the start: %s", self.number,
                         history[-1], exc)
-            return
+            return False
         log.info("trial %d retries trial %d from its last checkpoint %s", self.number,
                  history[-1], path)
         with open_dict(cfg):
             cfg.ckpt_path = path
             cfg.tags["resumes_trial"] = history[-1]
+        return True
 
     def _finish(self, tracker: TrialCallback, values: list[float] | None = None,
                 state: TrialState | None = None) -> None:

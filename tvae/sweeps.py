@@ -138,7 +138,8 @@ class StaleTrial:
             try:  # another machine's store, or a server that is down: the retry still counts
                 client = mlflow.MlflowClient(self.tracking_uri)
                 client.set_tag(run_id, "sweep_state", STATES[TrialState.FAIL])
-                client.set_terminated(run_id, "FAILED")
+                if client.get_run(run_id).info.status == "RUNNING":  # (KILLED by SIGTERM: kept)
+                    client.set_terminated(run_id, "FAILED")
             except Exception as exc:
                 log.warning("trial %d: its MLflow run %s in %s could not be ended FAILED: %s",
                             trial.number, run_id, self.tracking_uri, exc)

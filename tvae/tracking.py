@@ -152,10 +152,14 @@ class RunRecord:
         client = self.logger.experiment
         if not self.live:
             prior = self._prior.info
-            if prior.end_time:
-                client.set_terminated(self.run_id, prior.status, end_time=prior.end_time)
-            else:
-                client.update_run(self.run_id, prior.status)
+            try:
+                if prior.end_time:
+                    client.set_terminated(self.run_id, prior.status, end_time=prior.end_time)
+                else:
+                    client.update_run(self.run_id, prior.status)
+            except Exception as exc:  # a store that is down: the run's own error goes on
+                log.warning("MLflow run %s could not get back its status %s: %s", self.run_id,
+                            prior.status, exc)
             return
         upload = self._upload_checkpoints(ckpt)
         if error is None and upload is None:

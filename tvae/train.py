@@ -130,9 +130,11 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
         result = TrainingResult(metrics, record.run_id,
                                 str(Path(best).resolve()) if best else None)
     except BaseException as exc:  # also Ctrl-C and SIGTERM: the run gets its true status
-        record.close(ckpt_cb, exc)
-        if isinstance(exc, SIGTERMException):  # Lightning's, with no exit code: 0 said success
-            raise SystemExit(SIGTERM_EXIT) from exc
+        try:
+            record.close(ckpt_cb, exc)
+        finally:
+            if isinstance(exc, SIGTERMException):  # Lightning's has no exit code: 0, "success"
+                raise SystemExit(SIGTERM_EXIT) from exc
         raise
     record.close(ckpt_cb, None)
     return result
@@ -254,8 +256,8 @@ def _make_logger(cfg: DictConfig, model: ForecastModule, datamodule: Any,
     if run_id is None and resume is not None and resume.get("mlflow_run_id"):
         run_id = resume["mlflow_run_id"]
         if not _run_exists(uri, run_id):
-            log.warning("the checkpoint's MLflow run %s is not in the store %s: training goes "
-                        "on in a new run, tagged resumed_from_run", run_id, uri)
+            log.warning("the checkpoint's MLflow run %s is not in the store %s (or deleted): "
+                        "training goes on in a new run, tagged resumed_from_run", run_id, uri)
             run_id, origin = None, resume["mlflow_run_id"]
     logger = hydra.utils.instantiate(logger_cfg, run_name=run_name, run_id=run_id)
     return logger, run_id is not None, origin

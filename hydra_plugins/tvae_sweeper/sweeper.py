@@ -133,7 +133,7 @@ class TvaeSweeper(Sweeper):
                             hydra_overrides, self.n_jobs))
         in_flight: dict[int, int] = {}  # trial number -> trial id
         asked = failed = retries = 0  # retries: of this sweep's killed jobs, run on top
-        over_budget = False
+        over_budget = preempted = False
         with Heartbeat(storage, self.study_config.heartbeat_interval) as heartbeat:
             try:
                 while True:
@@ -156,11 +156,17 @@ class TvaeSweeper(Sweeper):
                         state, retried = self._settle(study, storage, number, killed_by)
                         failed += state == TrialState.FAIL
                         retries += retried
-                        over_budget = failed > self.max_failure_rate * self.n_trials
+                        over_budget = failed > self.max_failure_rate * (self.n_trials + retries)
+            except SystemExit as exc:  # SIGTERM in a job of this process (n_jobs=1): preempted
+                preempted = exc.code == SIGTERM_EXIT
+                raise
             finally:
                 jobs.stop()
                 for number in in_flight:  # interrupted: their jobs were stopped
-                    study.tell(number, state=TrialState.FAIL, skip_if_finished=True)
+                    running = storage.get_trial(in_flight[number]).state == TrialState.RUNNING
+                    frozen = study.tell(number, state=TrialState.FAIL, skip_if_finished=True)
+                    if preempted and running:  # like a killed slot job: retried (a later sweep)
+                        self.study_config.dead_trial()(study, frozen, "was stopped by SIGTERM")
         log.info("sweep summary\n%s", summary(study))
         if over_budget:
             raise SweepStoppedError(
