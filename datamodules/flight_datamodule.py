@@ -382,7 +382,8 @@ class RealDataModule(FlightDataModule):
         train_val = self.ids["train_val"]
         return {"train": [train_val[i] for i in self.train_index],
                 "val": [train_val[i] for i in self.val_index], "test": self.ids["test"],
-                "source": str(self.path), "source_sha256": self._digest(), "seed": self.seed}
+                "source": str(Path(self.path).resolve()), "source_sha256": self._digest(),
+                "seed": self.seed}
 
     def _digest(self) -> str:
         """SHA-256 of the recordings file: the same flights wherever the file lies."""

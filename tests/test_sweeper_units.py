@@ -318,7 +318,7 @@ def test_a_retry_resumes_only_from_the_dead_trials_own_checkpoint(tmp_path, tiny
 def test_a_retry_that_cannot_resume_on_its_split_starts_afresh(tmp_path):
     """With `data.seed=${sweep_trial}` a retry splits the flights otherwise than the dead job
     did: resuming is refused before any run is touched, and the retry trains from the start."""
-    from tvae.heldout import SeenFlightsError
+    from tvae.heldout import SeenFlightsError, SplitChangedError
 
     config = StudyConfig("s", f"sqlite:///{tmp_path}/optuna.db")
     optuna.create_study(study_name="s", storage=config.open_storage()).ask()
@@ -328,14 +328,33 @@ def test_a_retry_that_cannot_resume_on_its_split_starts_afresh(tmp_path):
     def train(cfg, callbacks):
         calls.append(cfg.ckpt_path)
         if cfg.ckpt_path is not None:
-            raise SeenFlightsError("ckpt_path=x: the data splits its flights otherwise")
+            raise SplitChangedError("ckpt_path=x: the data splits its flights otherwise")
         return "trained"
+
+    def unreadable(cfg, callbacks):  # another held-out error, after the run was touched
+        raise SeenFlightsError("split.json of the pre-trained model cannot be read")
 
     cfg = OmegaConf.create({"tags": {"resumes_trial": 3}, "ckpt_path": "x"})
     assert job._train(cfg, train, None, resumed=True) == "trained"
     assert calls == ["x", None] and "resumes_trial" not in cfg.tags
     with pytest.raises(SeenFlightsError):  # a ckpt_path the job was given: its error stands
         job._train(OmegaConf.create({"tags": {}, "ckpt_path": "x"}), train, None, resumed=False)
+    with pytest.raises(SeenFlightsError, match="cannot be read"):  # not retried afresh
+        job._train(OmegaConf.create({"tags": {"resumes_trial": 3}, "ckpt_path": "x"}),
+                   unreadable, None, resumed=True)
+
+
+@pytest.mark.parametrize(("status", "after"), [("FINISHED", "FAILED"), ("KILLED", "KILLED")])
+def test_a_dead_trials_run_ends_failed_unless_sigterm_ended_it_killed(tmp_path, tiny_run,
+                                                                     status, after):
+    """Lightning marks a run FINISHED after each fit and test, while the job still had work
+    (the post-hoc fits, the upload): a job killed then left a FINISHED run of a FAIL trial."""
+    mlflow_uri = f"sqlite:///{tiny_run['root']}/mlruns/mlflow.db"
+    sweeper, storage, study, client, run_id = _trial_with_run(tmp_path, mlflow_uri)
+    client.set_terminated(run_id, status)
+    frozen = study.tell(0, state=TrialState.FAIL)
+    sweeper.study_config.dead_trial()(study, frozen, "was killed by SIGKILL")
+    assert client.get_run(run_id).info.status == after
 
 
 def test_a_job_that_exits_without_telling_is_failed_and_not_retried(tmp_path, tiny_run):

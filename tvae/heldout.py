@@ -21,14 +21,19 @@ class SeenFlightsError(ValueError):
     """Flights held out from a model are used where it saw them, or the other way round."""
 
 
-def run_split(ckpt: str | Path | None, run_id: str | None = None,
-              tracking_uri: str | None = None) -> tuple[dict[str, Any], str] | None:
+class SplitChangedError(SeenFlightsError):
+    """The data splits its flights otherwise than the model's run did."""
+
+
+def run_split(ckpt: str | Path, run_id: str | None = None, tracking_uri: str | None = None,
+              beside: bool = True) -> tuple[dict[str, Any], str] | None:
     """The split of the run that wrote `ckpt` and where it was found: split.json in the run
-    folder (<run>/checkpoints/<ckpt>), else MLflow run `run_id`'s artifact; None if neither is
-    at hand (a checkpoint copied on its own, simulated data)."""
-    beside = None if ckpt is None else Path(ckpt).resolve().parent.parent / SPLIT_FILE
-    if beside is not None and beside.is_file():
-        return _read(beside), str(beside)
+    folder (<run>/checkpoints/<ckpt>; not looked for without `beside`), else MLflow run
+    `run_id`'s artifact; None if neither is at hand (a checkpoint copied on its own,
+    simulated data)."""
+    folder = Path(ckpt).resolve().parent.parent / SPLIT_FILE if beside else None
+    if folder is not None and folder.is_file():
+        return _read(folder), str(folder)
     if not (run_id and tracking_uri):
         log.info("%s: no %s of its training run found; its held-out flights are not checked",
                  ckpt, SPLIT_FILE)
@@ -95,7 +100,7 @@ def check_same_split(model_split: tuple[dict[str, Any], str] | None,
     changed = [role for role in ("train", "val", "test")
                if sorted(map(str, split.get(role, []))) != sorted(map(str, data_split[role]))]
     if changed:
-        raise SeenFlightsError(
+        raise SplitChangedError(
             f"{what}: the data splits its flights otherwise than the model's run did ({where}): "
             f"its {', '.join(changed)} flights differ; give the data settings it was trained "
             f"with (data.seed, data.test_fraction, data.val_fraction, data.split_file)")
@@ -119,7 +124,11 @@ def _same_recordings(a: dict[str, Any], b: dict[str, Any]) -> bool:
     if a.get("source_sha256") and a.get("source_sha256") == b.get("source_sha256"):
         return True
     x, y = a.get("source"), b.get("source")
-    return x is not None and y is not None and Path(str(x)).resolve() == Path(str(y)).resolve()
+    same = x is not None and y is not None and Path(str(x)).resolve() == Path(str(y)).resolve()
+    if same and a.get("source_sha256") and b.get("source_sha256"):
+        log.warning("%s changed since the model's run read it: its flight ids are taken to "
+                    "name the same flights", x)
+    return same
 
 
 def pretrained_split(init_from: str | None, tracking_uri: str | None) -> dict[str, Any] | None:
@@ -133,5 +142,5 @@ def pretrained_split(init_from: str | None, tracking_uri: str | None) -> dict[st
         found = run_split(init_from, read_checkpoint(init_from).get("mlflow_run_id"),
                           tracking_uri)
     else:  # an MLflow run id: its split.json artifact (Pretrained.load fetches the weights)
-        found = run_split(None, init_from, tracking_uri)
+        found = run_split(f"model.init_from={init_from}", init_from, tracking_uri, beside=False)
     return found[0] if found else None

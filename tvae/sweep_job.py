@@ -27,7 +27,7 @@ from optuna.trial import TrialState
 
 from hydra_plugins.tvae_sweeper.config import TvaeSweeperConf
 from tvae.checkpoint import read_checkpoint
-from tvae.heldout import SeenFlightsError
+from tvae.heldout import SplitChangedError
 from tvae.sweeps import STATES, Heartbeat, StudyConfig, make_pruner
 
 log = logging.getLogger(__name__)
@@ -184,7 +184,7 @@ class SweepTrial:
         job's (`data.seed=${sweep_trial}`) starts afresh (the refusal comes before any run)."""
         try:
             return train(cfg, [tracker])
-        except SeenFlightsError as exc:
+        except SplitChangedError as exc:
             if not resumed:
                 raise
             log.warning("trial %d cannot resume: %s; it starts afresh", self.number, exc)

@@ -138,7 +138,9 @@ class StaleTrial:
             try:  # another machine's store, or a server that is down: the retry still counts
                 client = mlflow.MlflowClient(self.tracking_uri)
                 client.set_tag(run_id, "sweep_state", STATES[TrialState.FAIL])
-                if client.get_run(run_id).info.status == "RUNNING":  # (KILLED by SIGTERM: kept)
+                # KILLED (SIGTERM) is kept; FINISHED too would be a lie: Lightning marks a run
+                # FINISHED after each fit and test, while the job still had work to do
+                if client.get_run(run_id).info.status != "KILLED":
                     client.set_terminated(run_id, "FAILED")
             except Exception as exc:
                 log.warning("trial %d: its MLflow run %s in %s could not be ended FAILED: %s",

@@ -172,7 +172,8 @@ class TvaeSweeper(Sweeper):
             raise SweepStoppedError(
                 f"sweep stopped: {failed} of the {asked} trials this sweep ran in study "
                 f"{study.study_name!r} failed, more than max_failure_rate={self.max_failure_rate}"
-                f" (sweep_max_failure_rate) of n_trials={self.n_trials}")
+                f" (sweep_max_failure_rate) of n_trials={self.n_trials}"
+                + (f" + {retries} retries of killed jobs" if retries else ""))
 
     def _check_jobs_compose(self, space: SearchSpace) -> None:
         """Compose the job config of every choice and range end once, before any trial: a
