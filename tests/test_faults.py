@@ -364,3 +364,8 @@ def test_a_moved_state_is_read_in_the_new_folder_only_for_its_own_best_checkpoin
     # moved twice: best.ckpt still names the folder it was written in, before `old`
     best_file(str(tmp_path / "first" / "best.ckpt"), 0.5)
     assert _as_of_folder(state, old, new)["best_model_path"] == str(new / "best.ckpt")
+    # the run resumed is known: a best.ckpt of another run, even with that score, is not its
+    assert _as_of_folder(state, old, new, run_id="run-a") is state
+    torch.save({**torch.load(new / "best.ckpt", weights_only=True), "mlflow_run_id": "run-a"},
+               new / "best.ckpt")
+    assert _as_of_folder(state, old, new, run_id="run-a")["dirpath"] == str(new)

@@ -80,6 +80,10 @@ class BestAndLastCheckpoint(ModelCheckpoint):
     rewrites it only on epochs that also saved a top-k checkpoint, so after a plateau a
     killed run resumed epochs back and logged them twice."""
 
+    # the MLflow run of the checkpoint training resumes from (tvae.train sets it): a best.ckpt
+    # found in a moved run folder must be that run's
+    resumed_run: str | None = None
+
     @property
     def state_key(self) -> str:
         """ModelCheckpoint's key: checkpoints keep its state under it, and resume either way."""
@@ -93,7 +97,8 @@ class BestAndLastCheckpoint(ModelCheckpoint):
         holds the best checkpoint the state names, the state is read as of that folder."""
         old = state_dict.get("dirpath")
         if old is not None and self.dirpath is not None and old != self.dirpath:
-            state_dict = _as_of_folder(state_dict, Path(old), Path(self.dirpath))
+            state_dict = _as_of_folder(state_dict, Path(old), Path(self.dirpath),
+                                       self.resumed_run)
         super().load_state_dict(state_dict)
 
     def on_train_epoch_end(self, trainer: Any, pl_module: Any) -> None:
@@ -113,15 +118,18 @@ class BestAndLastCheckpoint(ModelCheckpoint):
             self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
 
 
-def _as_of_folder(state: dict[str, Any], old: Path, new: Path) -> dict[str, Any]:
+def _as_of_folder(state: dict[str, Any], old: Path, new: Path,
+                  run_id: str | None = None) -> dict[str, Any]:
     """ModelCheckpoint's `state` with the files it names in folder `old` named in `new`; the
     state unchanged unless its best checkpoint was in `old` and `new` holds that file (the
-    same best score in it: not another run's best.ckpt)."""
+    same best score in it, and written by MLflow run `run_id` where that is known: not
+    another run's best.ckpt)."""
     def moved(path: str | None) -> str | None:
         return str(new / Path(path).name) if path and Path(path).parent == old else path
 
     best = state.get("best_model_path")
-    if not best or Path(best).parent != old or not _holds_best(new / Path(best).name, state):
+    if not best or Path(best).parent != old or \
+            not _holds_best(new / Path(best).name, state, run_id):
         return state
     return {**state, "dirpath": str(new), "best_model_path": moved(best),
             "last_model_path": moved(state.get("last_model_path")),
@@ -129,16 +137,19 @@ def _as_of_folder(state: dict[str, Any], old: Path, new: Path) -> dict[str, Any]
             "best_k_models": {moved(k): v for k, v in (state.get("best_k_models") or {}).items()}}
 
 
-def _holds_best(path: Path, state: dict[str, Any]) -> bool:
+def _holds_best(path: Path, state: dict[str, Any], run_id: str | None) -> bool:
     """Whether `path` is the checkpoint whose score `state` calls the best: its own state
     names a file of that name with that score (in the folder it was written in, which may
     be neither `state`'s nor `path`'s after moves)."""
     if not path.is_file():
         return False
     try:
-        saved = torch.load(path, map_location="cpu", weights_only=True).get("callbacks", {})
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception:  # not a whole checkpoint: not the one the state names
         return False
+    if run_id is not None and ckpt.get("mlflow_run_id") != run_id:
+        return False
+    saved = ckpt.get("callbacks", {})
     score = state.get("best_model_score")
     name = Path(state["best_model_path"]).name
     return any(isinstance(c, dict) and Path(str(c.get("best_model_path"))).name == name

@@ -23,7 +23,7 @@ from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig
 
 from tvae.checkpoint import check_resumable, read_checkpoint
-from tvae.checkpointing import AtomicCheckpointIO
+from tvae.checkpointing import AtomicCheckpointIO, BestAndLastCheckpoint
 from tvae.config import (
     CONFIG_DIR,
     SIGTERM_EXIT,
@@ -79,6 +79,8 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
         # go on in the run's own checkpoint folder: Lightning then restores the best score and
         # path, so best.ckpt stays the best over the whole run
         ckpt_cb.dirpath = str(Path(ckpt_path).resolve().parent)
+        if isinstance(ckpt_cb, BestAndLastCheckpoint):  # (a moved folder: tvae.checkpointing)
+            ckpt_cb.resumed_run = resume.get("mlflow_run_id")
     logger, continued, origin = _make_logger(cfg, model, datamodule, resume)
     # One MLflow run, kept by global rank 0; under DDP the other processes only train. Each
     # process knows its rank before `fit` from its launcher: Lightning's (one node), torchrun
