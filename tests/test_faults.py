@@ -369,3 +369,25 @@ def test_a_moved_state_is_read_in_the_new_folder_only_for_its_own_best_checkpoin
     torch.save({**torch.load(new / "best.ckpt", weights_only=True), "mlflow_run_id": "run-a"},
                new / "best.ckpt")
     assert _as_of_folder(state, old, new, run_id="run-a")["dirpath"] == str(new)
+
+
+def test_a_failed_resume_keeps_its_own_error_when_the_store_is_down(caplog):
+    """A continued run that never went live gets its old status back; with the MLflow server
+    down that fails too, and must not replace the error that ended the resume."""
+    from types import SimpleNamespace
+
+    class DownStore:
+        def get_run(self, run_id):
+            return SimpleNamespace(info=SimpleNamespace(status="FINISHED", end_time=5),
+                                   data=SimpleNamespace(tags={}))
+
+        def set_terminated(self, *args, **kwargs):
+            raise ConnectionError("the MLflow server does not answer")
+
+        update_run = set_terminated
+
+    record = tracking.RunRecord(SimpleNamespace(experiment=DownStore(), run_id="r"),
+                                continued=True)
+    with caplog.at_level("WARNING"):
+        record.close(None, ValueError("the resume failed"))  # returns: the caller re-raises
+    assert "could not get back its status FINISHED" in caplog.text

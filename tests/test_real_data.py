@@ -205,6 +205,15 @@ def test_eval_and_calibration_refuse_flights_the_model_has_seen(make_cfg, tmp_pa
                            config_name="calibrate"))
     assert not (tmp_path / "c.ckpt").exists()
 
+    # what a fine-tuning run keeps of the model it starts from: by path or by MLflow run id
+    from tvae.checkpoint import read_checkpoint
+    from tvae.heldout import pretrained_split
+
+    saved = json.loads((tmp_path / "run" / "split.json").read_text())
+    run_id = read_checkpoint(ckpt)["mlflow_run_id"]
+    assert pretrained_split(str(ckpt), uri) == pretrained_split(run_id, uri) == saved
+    assert pretrained_split(str(ckpt), None) == saved  # the run folder's, no store needed
+
     # resuming the run on another split would train on its test flights
     with pytest.raises(SeenFlightsError, match=r"the data splits its flights otherwise than "
                                                r"the model's run did .*its train, val, test"):
