@@ -221,9 +221,10 @@ def calibrate_checkpoint(ckpt_path: str | Path, out: str | Path | None, flights:
 def _flights(cfg: DictConfig, config: dict[str, Any], ckpt: Path, run_id: str | None
              ) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
     """cfg.data's training and validation flights, on the checkpoint's grid (else a
-    ValueError), checked against the model's split: τ is fitted on validation flights that
-    are neither its training nor its test flights, the anchor's ball model on flights that
-    are not its test flights (the split from the run folder, else MLflow run `run_id`)."""
+    ValueError), checked against the model's split: τ and the anchor's blend are fitted on
+    validation flights that are neither its training nor its test flights, the anchor's ball
+    model on flights that are not its test flights (the split from the run folder, else
+    MLflow run `run_id`)."""
     silence_benign_warnings()
     dm = instantiate(cfg, "data")
     dm.setup("fit")
@@ -237,12 +238,12 @@ def _flights(cfg: DictConfig, config: dict[str, Any], ckpt: Path, run_id: str | 
     split = dm.split()
     if split is not None:
         model_split = run_split(ckpt, run_id, cfg.paths.mlflow_uri)
-        if cfg.get("temperature") is None:  # (a τ given by hand fits nothing)
+        fits = [what for what, fitted in (("the calibration", cfg.get("temperature") is None),
+                                          ("the anchor's blend", cfg.anchor.enabled)) if fitted]
+        if fits:  # (a τ given by hand fits nothing)
             check_unseen(model_split, split, split["val"], ("train", "test"),
-                         "to fit the calibration on")
+                         f"to fit {' and '.join(fits)} on")
         if cfg.anchor.enabled:
-            check_unseen(model_split, split, split["val"], ("train", "test"),
-                         "to fit the anchor's blend on")
             check_unseen(model_split, split, split["train"], ("test",), "to fit the anchor on")
     return {name: flight_arrays(dm, name) for name in ("train", "val")}
 

@@ -1,4 +1,5 @@
-"""Where things are: the Hydra config folder, the output root, the shipped data; the resolvers.
+"""Where things are: the Hydra config folder, the output root, the shipped data; the resolvers;
+the constants the entry points and the sweeper share (tvae-train's config name, exit status).
 
 Entry points (`tvae-train`, `tvae-eval`, `tvae-compare`, sweeps, tests) import this module;
 importing it registers the `${tvae_root:}` and `${tvae_data:}` resolvers the configs use.

@@ -74,7 +74,8 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
     ] + list(extra_callbacks)
     ckpt_cb = next((c for c in callbacks if isinstance(c, ModelCheckpoint)), None)
     ckpt_path = cfg.get("ckpt_path")
-    resume = _resume_checkpoint(ckpt_path, model, datamodule.split())
+    split = datamodule.split()  # recorded data: the flight ids of each split, else None
+    resume = _resume_checkpoint(ckpt_path, model, split)
     if resume is not None and ckpt_cb is not None:
         # go on in the run's own checkpoint folder: Lightning then restores the best score and
         # path, so best.ckpt stays the best over the whole run
@@ -95,7 +96,6 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
                          **({"resumed_from_run": origin} if origin else {}),
                          **(cfg.get("tags") or {})})
         log_summary_params(record, model, datamodule, resumed=continued)
-        split = datamodule.split()
         if split is not None and rank_zero:  # held-out flights, to evaluate on the same ones
             model_cfg = cfg.get("model") or {}
             pretrained = pretrained_split(model_cfg.get("init_from"),
@@ -293,7 +293,8 @@ def _resume_checkpoint(ckpt_path: str | None, model: ForecastModule,
         raise ValueError(f"ckpt_path={ckpt_path}: a {model.kind} model is fitted in one go, so "
                          "there is no training to resume; run without ckpt_path")
     ckpt = read_checkpoint(ckpt_path)
-    check_same_split(run_split(ckpt_path), split, f"ckpt_path={ckpt_path}")
+    if split is not None:  # (simulated data has no flight ids to compare)
+        check_same_split(run_split(ckpt_path), split, f"ckpt_path={ckpt_path}")
     check_resumable(ckpt_path, ckpt, model.hparams)
     return ckpt
 
