@@ -144,16 +144,12 @@ class Predictor:
                              f"times is {positions} sampled positions, over the limit of "
                              f"{MAX_POSITIONS} per call: ask for fewer samples or times, or "
                              f"split the call")
-        steps = np.concatenate([np.concatenate([q.step, q.step[q.frac > 0] + 1])
-                                for q in queries])
-        values = np.array([q.values for q in queries])  # (B, T, D)
+        steps, span = _read_steps(queries)
+        values = np.array([q.values for q in queries], dtype=np.float32)  # (B, T, D)
         mask = np.array([q.mask for q in queries])  # (B, T)
-        span = (min(q.span[0] for q in queries), max(q.span[1] for q in queries))
-        if not (steps[1:] > steps[:-1]).all():
-            steps = np.unique(steps)  # (R,) sorted distinct
         with torch.inference_mode():
             sampler = self.sampler() if pre is None else pre[0]
-            grid = self._sample(sampler, torch.from_numpy(values).to(self.device, torch.float32),
+            grid = self._sample(sampler, torch.from_numpy(values).to(self.device),
                                 torch.from_numpy(mask).to(self.device), steps, n_samples, seed,
                                 span, pre)
         grid = grid.cpu().numpy()
@@ -212,10 +208,19 @@ class Predictor:
         return n
 
 
+def _read_steps(queries: list[GridQuery]) -> tuple[np.ndarray, tuple[int, int]]:
+    """The sorted distinct grid steps (R,) that the queries read, and the span [lo, hi) of
+    their observed steps."""
+    if len(queries) == 1:
+        return queries[0].read_steps, queries[0].span
+    steps = np.unique(np.concatenate([q.read_steps for q in queries]))
+    return steps, (min(q.span[0] for q in queries), max(q.span[1] for q in queries))
+
+
 def _interpolate(grid: np.ndarray, steps: np.ndarray, q: GridQuery) -> np.ndarray:
     """(S, R, D) samples at grid `steps` → (S, K, D) float32 at the query's times."""
     if not q.frac.any():
-        if np.array_equal(steps, q.step):
+        if steps is q.step or np.array_equal(steps, q.step):
             return grid  # the asked times are exactly the decoded steps
         return grid[:, np.searchsorted(steps, q.step)]
     before = grid[:, np.searchsorted(steps, q.step)]

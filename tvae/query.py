@@ -37,6 +37,15 @@ class GridQuery:
         seen = np.flatnonzero(self.mask)
         return (int(seen[0]), int(seen[-1]) + 1) if len(seen) else (0, 0)
 
+    @cached_property
+    def read_steps(self) -> np.ndarray:
+        """The sorted distinct grid steps (R,) that interpolating at the asked times reads:
+        `step` itself when the times are on distinct increasing steps (the usual query)."""
+        step = self.step
+        if not self.frac.any() and (step[1:] > step[:-1]).all():
+            return step
+        return np.unique(np.concatenate([step, step[self.frac > 0] + 1]))
+
 
 class QueryChecker:
     """Checks for one model's queries (built once per predictor)."""

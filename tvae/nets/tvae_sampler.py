@@ -153,39 +153,41 @@ class TVAESampler:
         are dense (the few extra ones are dropped), a gather when they are few and scattered.
         """
         if len(first) == 1:  # one trajectory: the bias add fused into the product
-            h = torch.addmm(first, z.flatten(0, 1), self.z_in[0]).view(*z.shape[:2], -1)
+            h = torch.addmm(first, z.flatten(0, 1), self.z_in[0])  # (S·B, W)
         else:
-            h = (z @ self.z_in[0]).add_(first)  # (S, B, W)
+            h = (z @ self.z_in[0]).add_(first).flatten(0, 1)
         h = h.relu_()
         if self.hidden:
             h = _layers(h.to(self.dtype), self.hidden)
         if steps is None:
-            return self._out(h, slice(None), self.n_steps)
-        lo, hi, n = int(steps[0]), int(steps[-1]) + 1, len(steps)
-        if 2 * n > hi - lo:  # dense
-            y = self._out(h, slice(lo * self.dim, hi * self.dim), hi - lo)
-            return y if n == hi - lo else y[:, :, torch.from_numpy(steps - lo).to(y.device)]
-        units = (steps[:, None] * self.dim + np.arange(self.dim)).ravel()
-        return self._out(h, torch.from_numpy(units).to(h.device), n)
+            y = self._out(h, slice(None))
+        else:
+            lo, hi, n = int(steps[0]), int(steps[-1]) + 1, len(steps)
+            if 2 * n > hi - lo:  # dense
+                y = self._out(h, slice(lo * self.dim, hi * self.dim))
+                if n < hi - lo:
+                    y = y.view(len(h), hi - lo, self.dim)[:, torch.from_numpy(steps - lo)]
+            else:
+                units = (steps[:, None] * self.dim + np.arange(self.dim)).ravel()
+                y = self._out(h, torch.from_numpy(units).to(h.device))
+        return y.view(*z.shape[:2], -1, self.dim)  # (S·B, R·D) → (S, B, R, D)
 
-    def _out(self, h: torch.Tensor, units: slice | torch.Tensor, n: int) -> torch.Tensor:
-        """Output units (S, B, W) → (S, B, n, D) float32 metres."""
+    def _out(self, h: torch.Tensor, units: slice | torch.Tensor) -> torch.Tensor:
+        """Output units (S·B, W) → (S·B, units) float32 metres."""
         if isinstance(units, slice) and self.packed is not None:  # every unit, then slice
-            y = torch.ops.mkldnn._linear_pointwise(h.flatten(0, 1).to(self.dtype),
-                                                   self.packed, self.b_out, "none", [], "")
-            y = torch.addcmul(self.loc[units], y[:, units], self.scale[units])
-        elif isinstance(units, slice):  # a block of steps: the dtype's fast product
-            y = _addmm_live(self.b_out[units], h.flatten(0, 1).to(self.dtype),
-                            self.w_out[:, units])
-            if not self.fold:
-                y = torch.addcmul(self.loc[units], y, self.scale[units])
-        else:  # a few scattered steps: a small float32 product (bfloat16 gains nothing there)
-            y = torch.addmm(self.b_out.index_select(0, units).float(), h.flatten(0, 1).float(),
-                            self.w_rows.index_select(0, units).float().t())
-            if not self.fold:
-                y = torch.addcmul(self.loc.index_select(0, units), y,
-                                  self.scale.index_select(0, units))
-        return y.view(*h.shape[:2], n, self.dim)  # (S·B, n·D) → (S, B, n, D)
+            y = torch.ops.mkldnn._linear_pointwise(h.to(self.dtype), self.packed, self.b_out,
+                                                   "none", [], "")
+            return torch.addcmul(self.loc[units], y[:, units], self.scale[units])
+        if isinstance(units, slice):  # a block of steps: the dtype's fast product
+            y = _addmm_live(self.b_out[units], h.to(self.dtype), self.w_out[:, units])
+            return y if self.fold else torch.addcmul(self.loc[units], y, self.scale[units])
+        # a few scattered steps: a small float32 product (bfloat16 gains nothing there)
+        y = torch.addmm(self.b_out.index_select(0, units).float(), h.float(),
+                        self.w_rows.index_select(0, units).float().t())
+        if self.fold:
+            return y
+        return torch.addcmul(self.loc.index_select(0, units), y,
+                             self.scale.index_select(0, units))
 
     def sample_latents(self, summary: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
                        eps: torch.Tensor, steps: np.ndarray | None = None) -> torch.Tensor:
@@ -240,7 +242,7 @@ def _addmm_live(bias: torch.Tensor, h: torch.Tensor, weight: torch.Tensor) -> to
 
 
 def _layers(h: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
-    """Dense layers (weight (in, out), bias), each followed by a ReLU."""
+    """Dense layers (weight (in, out), bias), each followed by a ReLU, on h (N, in)."""
     for w, b in layers:
-        h = torch.addmm(b, h.flatten(0, -2), w).view(*h.shape[:-1], -1).relu_()
+        h = torch.addmm(b, h, w).relu_()
     return h
