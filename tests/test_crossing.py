@@ -66,6 +66,37 @@ def test_samples_that_never_cross():
         f.crossing("y", 1.0, direction=0)
 
 
+def test_a_sample_on_the_plane_at_the_first_time_reaches_it_there():
+    times = np.linspace(0.0, 1.0, 11)
+    start = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 0.0], [0.0, 2.0, 0.0]])  # on, before, past
+    f = Forecast(times, _lines(times, start, np.tile([0.0, 1.0, 0.0], (3, 1))), np.zeros(3))
+    c = f.crossing("y", 1.0)
+    assert c.probability == pytest.approx(2 / 3)
+    np.testing.assert_allclose(c.times[:2], [0.0, 1.0], atol=1e-6)
+    assert np.isnan(c.times[2])
+    np.testing.assert_allclose(c.positions[0], start[0])
+
+
+def test_non_finite_samples_neither_cross_nor_turn_the_direction():
+    """A forecast built by hand with NaN samples: the direction of travel is that of the finite
+    samples' mean (a NaN in the plain mean would compare False and turn it round), a NaN
+    sample does not cross where it is NaN, and with no finite sample at an end the direction
+    must be given."""
+    times = np.linspace(0.0, 1.0, 11)
+    samples = _lines(times, np.zeros((4, 3)), np.tile([0.0, 1.0, 0.0], (4, 1)))
+    samples[0, -1, 1] = np.nan  # crosses y = 0.45 before its NaN
+    samples[1, :, 1] = np.nan  # never finite
+    c = Forecast(times, samples, np.zeros(3)).crossing("y", 0.45)
+    assert c.direction == 1 and c.probability == 0.75 and np.isnan(c.times[1])
+    np.testing.assert_allclose(c.times[[0, 2, 3]], 0.45, atol=1e-6)
+    samples = samples.copy()  # (the Forecast made its samples read-only)
+    samples[:, -1, 1] = np.nan
+    f = Forecast(times, samples, np.zeros(3))
+    with pytest.raises(ValueError, match="direction of travel is unknown.*give direction"):
+        f.crossing("y", 0.45)
+    assert f.crossing("y", 0.45, direction=1).probability == 0.75
+
+
 def test_quantiles_intervals_and_lazy_moments():
     rng = np.random.default_rng(1)
     samples = rng.normal(size=(4001, 5, 3)).astype(np.float32)

@@ -178,3 +178,33 @@ def test_hand_edited_checkpoint_names_the_bad_key(tiny_run, tmp_path):
     torch.save(ckpt, tmp_path / "edited.ckpt")
     with pytest.raises(ValueError, match="n_steps must be int, got str"):
         tvae.load_predictor(tmp_path / "edited.ckpt")
+
+
+def test_tensors_and_masked_arrays_are_read_as_their_data(predictor, flight):
+    """A tensor that requires grad is read detached (not torch's numpy() error), a bfloat16
+    one as float32, and a masked array's masked entries are missing observations (NaN), not
+    the values under the mask; a session takes torch scalars for its times."""
+    times, obs = flight
+    t, y, q = times[:30], obs[:30], times[30:40]
+    want = predictor.predict(t, y, q, seed=1).samples
+    got = predictor.predict(torch.tensor(t, requires_grad=True),
+                            torch.tensor(y, requires_grad=True), torch.tensor(q), seed=1,
+                            t_start=torch.tensor(t[0], requires_grad=True)).samples
+    np.testing.assert_array_equal(got, want)
+    rounded = torch.tensor(y).to(torch.bfloat16)
+    np.testing.assert_array_equal(
+        predictor.predict(t, rounded, q, seed=1).samples,
+        predictor.predict(t, rounded.float().numpy(), q, seed=1).samples)
+    hidden = np.ma.masked_array(y.copy(), mask=np.zeros_like(y, dtype=bool))
+    hidden.data[10:20], hidden.mask[10:20] = 5.0, True
+    missing = y.copy()
+    missing[10:20] = np.nan
+    np.testing.assert_array_equal(predictor.predict(t, hidden, q, seed=1).samples,
+                                  predictor.predict(t, missing, q, seed=1).samples)
+    with pytest.raises(ValueError, match="times must be finite"):
+        predictor.predict(np.ma.masked_array(t, mask=t > t[20]), y, q)
+    s = predictor.session(torch.tensor(t[0]))
+    for ti, yi in zip(t, y, strict=True):
+        s.observe(torch.tensor(ti), torch.tensor(yi, requires_grad=True))
+    # (its pre-activations are summed step by step: equal to float32 rounding)
+    np.testing.assert_allclose(s.predict(q, seed=1).samples, want, rtol=1e-5, atol=1e-5)

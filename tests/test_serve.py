@@ -77,6 +77,14 @@ def test_round_trip_matches_the_predictor(server, query, tiny_run, encoding):
     ({"times": [0.0], "obs": [[0, 0, 0]], "pred_times": [0.1], "schema": 7}, "schema 7"),
     ({"times": [0.0], "obs": [[0, 0, 0]], "pred_times": [0.1], "samples": "yes"}, "'samples'"),
     ({"times": [0.0], "obs": [[0, 0, 0]], "pred_times": [0.1], "encoding": "xml"}, "'encoding'"),
+    # numpy would read these as numbers; predict() refuses them, so must the server
+    ({"times": [0.0], "obs": [[True, True, False]], "pred_times": [0.1]}, "'obs'.*booleans"),
+    ({"times": ["0.0"], "obs": [[0, 0, 0]], "pred_times": [0.1]}, "'times'.*strings"),
+    ({"times": [0.0], "obs": [[0, 0, 0]], "pred_times": [False]}, "'pred_times'.*booleans"),
+    ({"times": [0.0], "obs": [[]], "pred_times": [0.1]}, "obs must have shape"),
+    # 1000 samples x 400 times x 3 > MAX_JSON_SAMPLES: refused in JSON (binary carries them)
+    ({"times": [0.0], "obs": [[0, 0, 0]], "pred_times": [0.001 * i for i in range(400)],
+      "n_samples": 1000, "samples": True}, "over the limit .* in a JSON reply.*binary"),
 ])
 def test_bad_requests_get_error_replies_and_the_server_keeps_serving(server, query, request_,
                                                                      match):
@@ -117,6 +125,25 @@ def test_a_client_sends_numpy_scalars_as_numbers(server, query):
                         t_start=np.float64(query[0][0]), samples=np.bool_(True))
         want = c.predict(*query, n_samples=5, seed=3, samples=True)
     np.testing.assert_array_equal(got["samples"], want["samples"])
+
+
+def test_a_client_refuses_what_the_server_would_and_names_a_bad_endpoint(server, query):
+    times, obs, pred = query
+    with Client(server["endpoint"]) as c:
+        with pytest.raises(ValueError, match="'obs'.*booleans"):
+            c.predict(times, obs > 0, pred)
+        with pytest.raises(ValueError, match="'times'.*strings"):
+            c.predict(times.astype(str), obs, pred)
+        rows = obs.tolist()
+        rows[3] = [None] * 3  # None is NaN: a missing observation, as in the request
+        nan = obs.copy()
+        nan[3] = np.nan
+        np.testing.assert_array_equal(c.predict(times, rows, pred, seed=1)["mean"],
+                                      c.predict(times, nan, pred, seed=1)["mean"])
+    with pytest.raises(RuntimeError, match="is closed"):
+        c.predict(*query)
+    with pytest.raises(ValueError, match="cannot connect to endpoint 'nonsense'"):
+        Client("nonsense")
 
 
 def test_sigterm_during_a_request_still_delivers_its_reply(tiny_run):

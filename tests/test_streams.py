@@ -9,6 +9,8 @@ import pytest
 import torch
 
 from tests.test_baselines import _physics_predictor
+from tvae.forecaster import build_forecaster
+from tvae.predictor import Predictor
 from tvae.streams import numpy_stream, torch_stream
 
 STREAMS = {
@@ -55,3 +57,21 @@ def test_copied_predictors_do_not_repeat_each_others_unseeded_samples(predictor)
         assert not np.array_equal(a, b)
         seeded = [q.predict(times, obs, times[-1:] + 0.1, seed=4).samples for q in (p, clone)]
         np.testing.assert_array_equal(*seeded)
+
+
+def test_unseeded_lstm_samples_ignore_torchs_global_seed_and_copies_draw_their_own():
+    """The LSTM draws its step noise itself: unseeded, from a stream of its own (a
+    `FreshStream`, reseeded in forked workers: tested above), so neither a torch.manual_seed
+    elsewhere nor a copy repeats its samples."""
+    p = Predictor(build_forecaster("lstm", {"n_steps": 40, "dim": 3, "dt": 0.01,
+                                            "loc": [0, 0, 0], "scale": [1, 1, 1],
+                                            "hidden_size": 8}), "lstm")
+    times = np.arange(10) * 0.01
+    obs = np.c_[times, 1.0 + times, 0.5 - times]
+    draws = []
+    for q in (p, p, copy.deepcopy(p)):
+        torch.manual_seed(0)
+        draws.append(q.predict(times, obs, [0.2, 0.3], n_samples=4).samples)
+    assert not np.array_equal(draws[0], draws[1]) and not np.array_equal(draws[1], draws[2])
+    np.testing.assert_array_equal(*(p.predict(times, obs, [0.2], seed=3).samples
+                                    for _ in range(2)))

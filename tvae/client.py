@@ -27,17 +27,29 @@ class Client:
 
         if encoding not in ("json", "binary"):
             raise ValueError(f"encoding must be 'json' or 'binary', got {encoding!r}")
+        if isinstance(timeout_ms, bool) or not isinstance(timeout_ms, int) or timeout_ms < 1:
+            raise ValueError(f"timeout_ms must be an integer >= 1, got {timeout_ms!r}")
         self.endpoint, self.timeout_ms, self.encoding = endpoint, timeout_ms, encoding
         self._context = zmq.Context()
-        self._socket = self._connect()
+        try:
+            self._socket = self._connect()
+        except ValueError:
+            self._context.term()
+            raise
 
     def _connect(self) -> Any:
+        """A REQ socket connected to the endpoint, or a ValueError naming it."""
         zmq = optional_module("zmq", "serve")
 
         socket = self._context.socket(zmq.REQ)
         socket.setsockopt(zmq.LINGER, 0)
         socket.setsockopt(zmq.RCVTIMEO, self.timeout_ms)
-        socket.connect(self.endpoint)
+        try:
+            socket.connect(self.endpoint)
+        except zmq.ZMQError as exc:
+            socket.close()
+            raise ValueError(f"cannot connect to endpoint {self.endpoint!r}: {exc} (an "
+                             f"endpoint is e.g. tcp://127.0.0.1:5555)") from None
         return socket
 
     def request(self, message: dict[str, Any] | bytes) -> dict[str, Any]:
@@ -45,6 +57,8 @@ class Client:
         fields, with a binary reply's arrays decoded into (writable) numpy arrays."""
         zmq = optional_module("zmq", "serve")
 
+        if self._socket.closed:
+            raise RuntimeError(f"this client of {self.endpoint} is closed")
         self._socket.send(message if isinstance(message, bytes) else
                           json.dumps(message, default=_plain).encode())
         try:
@@ -67,10 +81,10 @@ class Client:
                 samples: bool = False, t_start: float | None = None,
                 seed: int | None = None) -> dict[str, np.ndarray]:
         """mean (K, D), cov (K, D, D), noise_var (D,) and, if asked, samples (S, K, D)."""
-        obs = np.asarray(obs, dtype=np.float64)
-        message = {"schema": SCHEMA, "times": np.asarray(times, dtype=np.float64).tolist(),
+        obs = numbers("obs", obs)
+        message = {"schema": SCHEMA, "times": numbers("times", times).tolist(),
                    "obs": np.where(np.isnan(obs), None, obs).tolist(),
-                   "pred_times": np.asarray(pred_times, dtype=np.float64).tolist(),
+                   "pred_times": numbers("pred_times", pred_times).tolist(),
                    "n_samples": n_samples, "samples": samples, "encoding": self.encoding}
         message.update({k: v for k, v in (("t_start", t_start), ("seed", seed)) if v is not None})
         reply = self.request(message)
@@ -87,6 +101,34 @@ class Client:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def numbers(name: str, value: Any) -> np.ndarray:
+    """An array field of a request as float64 (None: NaN), or a ValueError naming the field.
+    Numbers only, as `predict` takes them: numpy alone would read True as 1 and "0.1" as 0.1."""
+    try:
+        if isinstance(value, np.ndarray) and value.dtype.kind in "iuf":
+            return value.astype(np.float64)
+        cells = np.array(value, dtype=object)
+        found = sorted({_KINDS[t] if t in _KINDS else _kind(t)
+                        for t in {type(c) for c in cells.flat}} - {""})
+        if found:
+            raise TypeError(f"found {', '.join(found)}")
+        return cells.astype(np.float64)
+    except (ValueError, TypeError, OverflowError) as exc:
+        raise ValueError(f"'{name}' must be a (nested) list of numbers of one shape: "
+                         f"{exc}") from None
+
+
+# what each type of cell is, by name ("" for numbers and None)
+_KINDS = {int: "", float: "", type(None): "", bool: "booleans", str: "strings",
+          list: "lists of another length", dict: "objects"}
+
+
+def _kind(cell_type: type) -> str:
+    if issubclass(cell_type, np.bool_ | bool):
+        return "booleans"
+    return "" if issubclass(cell_type, int | float | np.number) else cell_type.__name__
 
 
 def _plain(value: Any) -> Any:

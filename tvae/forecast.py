@@ -7,6 +7,7 @@ reads only the mean pays for nothing else.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -137,10 +138,12 @@ class Forecast:
 
         A sample crosses between consecutive times (in time order, whatever the order of the
         forecast's times) when it is strictly on the near side at the first and on or beyond
-        the plane at the next; time and position are linearly interpolated there.
+        the plane at the next; time and position are linearly interpolated there. A sample
+        on the plane at the first time reaches it there. Non-finite samples (a forecast built
+        by hand) do not cross where they are not finite.
         `direction` +1 / -1 asks for crossings with the coordinate increasing / decreasing;
-        by default it is the direction of travel of the mean from the first predicted time to
-        the last.
+        by default it is the direction of travel of the mean (of the finite samples) from the
+        first predicted time to the last.
         """
         n, _, dim = self.samples.shape
         a = AXES.index(axis) if isinstance(axis, str) and axis in AXES[:dim] else axis
@@ -155,8 +158,14 @@ class Forecast:
             order = np.argsort(t, kind="stable")
             t, samples = t[order], samples[:, order]
         if direction is None:
-            mean = self.mean[:, a]
-            direction = 1 if mean[np.argmax(self.times)] >= mean[np.argmin(self.times)] else -1
+            with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: said below
+                first, last = np.nanmean(samples[:, [0, -1], a], axis=0)
+            if not np.isfinite(last - first):
+                raise ValueError("the direction of travel is unknown: no sample is finite at "
+                                 "the first or the last predicted time; give direction=+1 or "
+                                 "-1")
+            direction = 1 if last >= first else -1
         if isinstance(direction, bool) or not isinstance(direction, int | np.integer) or \
                 direction not in (1, -1):
             raise ValueError(f"direction must be +1, -1 or None, got {direction!r}")
@@ -164,7 +173,9 @@ class Forecast:
         side = direction * (samples[:, :, a].astype(np.float64) - value)  # (S, K)
         crosses = (side[:, :-1] < 0) & (side[:, 1:] >= 0)  # (S, K-1)
         times, positions = np.full(n, np.nan), np.full((n, dim), np.nan)
-        s = np.flatnonzero(crosses.any(1))
+        on = side[:, 0] == 0  # on the plane at the first time
+        times[on], positions[on] = t[0], samples[on, 0]
+        s = np.flatnonzero(crosses.any(1) & ~on)
         if len(s):
             k = crosses[s].argmax(1)  # first crossing step of each crossing sample
             frac = side[s, k] / (side[s, k] - side[s, k + 1])  # in (0, 1]

@@ -13,6 +13,7 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
+import torch
 
 from tvae.forecaster import ForecasterConfig
 from tvae.grid import to_grid
@@ -161,7 +162,7 @@ class QueryChecker:
     def as_float_array(self, value: Any, name: str, where: str) -> np.ndarray:
         """A time array as float64; low-precision floats that cannot resolve the grid step at
         these magnitudes (float32 epoch seconds: 128 s apart) are an error that says so."""
-        arr = _array(value, name, where)
+        arr = as_array(value, name, where)
         if arr.dtype.kind == "f" and arr.dtype.itemsize < 8 and arr.size:
             finite = np.abs(arr[np.isfinite(arr)])
             resolution = float(np.spacing(finite.max())) if finite.size else 0.0
@@ -180,16 +181,23 @@ def _all_finite(x: np.ndarray) -> bool:
     return bool(np.isfinite(x.sum())) or bool(np.isfinite(x).all())
 
 
-def _array(value: Any, name: str, where: str) -> np.ndarray:
+def as_array(value: Any, name: str, where: str = "") -> np.ndarray:
+    """`value` as a numpy array: a torch tensor's data (detached, on the CPU), a masked
+    array's masked entries NaN (missing observations; as times they fail the finite check)."""
+    if isinstance(value, torch.Tensor):  # bfloat16 has no numpy type: float32 holds it
+        value = value.detach().cpu()
+        value = value.float() if value.dtype == torch.bfloat16 else value
     try:
+        if isinstance(value, np.ma.MaskedArray):
+            return value.astype(np.float64).filled(np.nan)
         return np.asarray(value)
-    except (ValueError, TypeError) as exc:  # e.g. ragged nested lists
+    except (ValueError, TypeError, RuntimeError) as exc:  # ragged lists, a tensor in a list
         raise ValueError(f"{where}{name} must be an array of numbers of one shape: "
                          f"{str(exc).splitlines()[0]}") from None
 
 
 def as_float_array(value: Any, name: str, where: str = "") -> np.ndarray:
-    arr = _array(value, name, where)
+    arr = as_array(value, name, where)
     if arr.dtype.kind not in "iuf":  # integers, floats
         if arr.dtype.kind == "b":
             raise TypeError(f"{where}{name} must be numbers, got booleans")

@@ -6,14 +6,15 @@
 Request (one frame, a JSON object): {"schema": 1 (optional), "times": [N], "obs": [N][D] (a
 null row, or null or NaN in a row = missing), "pred_times": [K], "n_samples": int (default
 30), "samples": bool (default false), "t_start": float (optional), "seed": int (optional),
-"encoding": "json" (default) or "binary"}.
+"encoding": "json" (default) or "binary"}; array fields hold JSON numbers only (true or
+"0.1" is an error, as in `predict`).
 Reply, "json": one frame {"schema": 1, "mean": [K][D], "cov": [K][D][D], "noise_var": [D],
-"samples": [S][K][D] (when asked)}. "binary": a multipart message, first the JSON header
-{"schema": 1, "arrays": [[name, dtype, shape], ...]} (dtype a numpy string such as "<f4"),
-then one frame per array with its raw C-order bytes: the same arrays without the cost of
-printing and parsing thousands of decimal numbers. Errors are always one JSON frame
-{"schema": 1, "error": "<message>"}. A bad request gets an error reply and the server goes
-on; SIGTERM or SIGINT stop it after the request in hand.
+"samples": [S][K][D] (when asked; at most MAX_JSON_SAMPLES coordinates)}. "binary": a
+multipart message, first the JSON header {"schema": 1, "arrays": [[name, dtype, shape], ...]}
+(dtype a numpy string such as "<f4"), then one frame per array with its raw C-order bytes:
+the same arrays without the cost of printing and parsing thousands of decimal numbers.
+Errors are always one JSON frame {"schema": 1, "error": "<message>"}. A bad request gets an
+error reply and the server goes on; SIGTERM or SIGINT stop it after the request in hand.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from tvae.cli import clean_errors, int_arg, parse_args
-from tvae.client import SCHEMA
+from tvae.client import SCHEMA, numbers
 from tvae.extras import optional_module
 from tvae.predictor import Predictor, load_predictor
 
@@ -35,6 +36,7 @@ FIELDS = {"schema", "times", "obs", "pred_times", "n_samples", "samples", "t_sta
 ENCODINGS = ("json", "binary")
 POLL_MS = 100  # how often the loop looks for a stop signal while idle
 LINGER_MS = 2000  # how long a stopping server waits to deliver the reply in hand
+MAX_JSON_SAMPLES = 2**20  # sample coordinates (S·K·D) in a JSON reply: ~20 MB of text
 
 
 def answer(predictor: Predictor, frames: list[bytes]) -> list[bytes]:
@@ -63,10 +65,10 @@ def answer(predictor: Predictor, frames: list[bytes]) -> list[bytes]:
         obs = msg["obs"]
         if isinstance(obs, list):  # a null row: a missing observation, as a NaN row is
             obs = [[None] * predictor.dim if row is None else row for row in obs]
-        obs = _numbers("obs", obs)  # null -> NaN: a missing observation
-        f = predictor.predict(_numbers("times", msg["times"]),
-                              obs.reshape(-1, predictor.dim) if obs.size == 0 else obs,
-                              _numbers("pred_times", msg["pred_times"]),
+        obs = numbers("obs", obs)  # null -> NaN: a missing observation
+        f = predictor.predict(numbers("times", msg["times"]),
+                              obs.reshape(0, predictor.dim) if obs.shape == (0,) else obs,
+                              numbers("pred_times", msg["pred_times"]),
                               n_samples=msg.get("n_samples", 30), t_start=msg.get("t_start"),
                               seed=msg.get("seed"))
     except (ValueError, TypeError) as exc:  # json.JSONDecodeError is a ValueError
@@ -74,9 +76,14 @@ def answer(predictor: Predictor, frames: list[bytes]) -> list[bytes]:
     except RecursionError:
         return [error_reply("the request is nested too deeply to parse")]
     arrays = {"mean": f.mean, "cov": f.cov, "noise_var": f.noise_var}
+    json_reply = msg.get("encoding", "json") == "json"
     if msg.get("samples", False):
+        if json_reply and f.samples.size > MAX_JSON_SAMPLES:
+            return [error_reply(f"{f.samples.size} sample coordinates are over the limit of "
+                                f"{MAX_JSON_SAMPLES} in a JSON reply (as text they take ~20 "
+                                f"bytes each): ask for fewer, or for encoding 'binary'")]
         arrays["samples"] = f.samples
-    if msg.get("encoding", "json") == "json":
+    if json_reply:
         return [json.dumps({"schema": SCHEMA, **{k: a.tolist() for k, a in arrays.items()}}
                            ).encode()]
     header = {"schema": SCHEMA, "arrays": [[k, a.dtype.newbyteorder("<").str, list(a.shape)]
@@ -84,15 +91,6 @@ def answer(predictor: Predictor, frames: list[bytes]) -> list[bytes]:
     return [json.dumps(header).encode(),
             *(np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes()
               for a in arrays.values())]
-
-
-def _numbers(name: str, value: object) -> np.ndarray:
-    """A request's array field as float64 (null: NaN), or an error naming the field."""
-    try:
-        return np.array(value, dtype=np.float64)
-    except (ValueError, TypeError, OverflowError) as exc:
-        raise ValueError(f"'{name}' must be a (nested) list of numbers of one shape: "
-                         f"{exc}") from None
 
 
 def error_reply(message: str) -> bytes:
@@ -103,12 +101,14 @@ def serve(predictor: Predictor, endpoint: str = "tcp://127.0.0.1:5555") -> None:
     """Answer requests on `endpoint` until SIGTERM/SIGINT (then close cleanly and return)."""
     zmq = optional_module("zmq", "serve")
 
-    stop = []
-    previous = {s: signal.signal(s, lambda *_: stop.append(True))
-                for s in (signal.SIGTERM, signal.SIGINT)}
-    context = zmq.Context()
-    socket = context.socket(zmq.REP)
-    try:
+    stop: list[bool] = []
+    previous = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    context = socket = None
+    try:  # whatever fails from here on, the signal handlers are given back
+        for s in previous:
+            signal.signal(s, lambda *_: stop.append(True))
+        context = zmq.Context()
+        socket = context.socket(zmq.REP)
         _bind(socket, endpoint)
         bound = socket.getsockopt_string(zmq.LAST_ENDPOINT)  # a wildcard port resolved
         print(f"tvae-serve: {predictor.kind} model, listening on {bound}", flush=True)
@@ -121,8 +121,10 @@ def serve(predictor: Predictor, endpoint: str = "tcp://127.0.0.1:5555") -> None:
                     frames = [error_reply(f"internal error: {exc!r}")]
                 socket.send_multipart(frames)
     finally:
-        socket.close(linger=LINGER_MS)  # the last reply still goes out, within LINGER_MS
-        context.term()
+        if socket is not None:
+            socket.close(linger=LINGER_MS)  # the last reply still goes out, within LINGER_MS
+        if context is not None:
+            context.term()
         for s, handler in previous.items():
             signal.signal(s, handler)
     print("tvae-serve: stopped", flush=True)

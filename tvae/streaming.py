@@ -19,7 +19,7 @@ import torch
 
 from tvae.forecast import Forecast
 from tvae.grid import grid_index
-from tvae.query import GridQuery, check_seed
+from tvae.query import GridQuery, as_array, check_seed
 
 if TYPE_CHECKING:
     from tvae.predictor import Predictor
@@ -48,12 +48,11 @@ class Session:
         """Add one observation (D,) at time t, not before the previous one (NaN = missing).
         A rejected observation leaves the session as it was."""
         checker = self.predictor.checker
-        if np.size(t) != 1 or np.ndim(xyz) > 2 or (np.ndim(xyz) == 2 and len(xyz) != 1):
+        t, xyz = as_array(t, "t"), as_array(xyz, "xyz")
+        if t.size != 1 or xyz.ndim > 2 or (xyz.ndim == 2 and len(xyz) != 1):
             raise ValueError(f"observe takes one observation: a time and a position (D,), got "
-                             f"times of shape {np.shape(t)} and positions of shape "
-                             f"{np.shape(xyz)}")
-        _, t_arr, y = checker.observations(np.reshape(t, 1), np.atleast_2d(xyz), self.t_start,
-                                           "")
+                             f"times of shape {t.shape} and positions of shape {xyz.shape}")
+        _, t_arr, y = checker.observations(t.reshape(1), np.atleast_2d(xyz), self.t_start, "")
         t = float(t_arr[0])
         if self.times and t < self.times[-1]:
             raise ValueError(f"observation at t = {t:.6f} s comes before the previous one at "

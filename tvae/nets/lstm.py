@@ -19,6 +19,7 @@ from torch import nn
 
 from tvae.forecaster import ForecasterConfig, sampled_steps
 from tvae.nets.common import Standardizer, gaussian_nll
+from tvae.streams import FreshStream, torch_stream
 
 CELL_ROWS = 512  # up to this many rows (samples × trajectories), recursion steps by cells
 
@@ -60,6 +61,10 @@ class RecurrentForecaster(nn.Module):
         # one-step noise starts at ~5 % of the data's std: a step moves a few per cent of it,
         # and Adam would need thousands of steps to walk the log-variance down from 0
         self.log_noise = nn.Parameter(torch.full((config.dim,), -6.0))
+        # unseeded sampling draws from a stream of its own per device (`tvae.streams`), not
+        # from torch's global generator: a forked worker or a torch.manual_seed elsewhere
+        # would otherwise repeat its "random" samples
+        self._streams: dict[torch.device, FreshStream[torch.Generator]] = {}
 
     def _shifted_inputs(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """(B, T, D), (B, T) → (B, T, F): step t holds observation t-1 and its flag (F = D+1),
@@ -116,6 +121,8 @@ class RecurrentForecaster(nn.Module):
         last = torch.where(mask, steps, -1).max(dim=1).values.repeat(n_samples)  # (S·B,)
         x = self._shifted_inputs(values, mask).repeat(n_samples, 1, 1)  # (S·B, T, F)
         shared = 1 if generator is not None else batch
+        if generator is None:
+            generator = self._streams.setdefault(x.device, torch_stream(x.device)).get()
         eps = torch.randn((n_samples, shared, T, self.dim), generator=generator,
                           device=x.device).expand(-1, batch, -1, -1).flatten(0, 1)  # (S·B, T, D)
         noise = torch.exp(0.5 * self.log_noise) * eps
