@@ -139,8 +139,8 @@ def load_flights(
     if suffix == ".npz":
         ids, raw = _read_legacy_npz(path, allow_pickle, len(position_columns))
     elif suffix in (".csv", ".parquet"):
-        table = _read_csv(path) if suffix == ".csv" else _read_parquet(path)
-        ids, raw, scattered = _group(path, table, id_column, time_column,
+        table, lines = _read_csv(path) if suffix == ".csv" else _read_parquet(path)
+        ids, raw, scattered = _group(path, table, lines, id_column, time_column,
                                      list(position_columns))
         if scattered:
             report.repairs["extra blocks of a flight's rows merged (two flights sharing an "
@@ -185,7 +185,8 @@ def _read_text(path: Path) -> str:
                          "UTF-8") from None
 
 
-def _read_csv(path: Path) -> dict[str, list[str]]:
+def _read_csv(path: Path) -> tuple[dict[str, list[str]], _Lines]:
+    """The columns, and where each row is in the file (blank lines are skipped)."""
     reader = csv.reader(io.StringIO(_read_text(path), newline=""))
     header = next(reader, None)
     if header is None:
@@ -198,19 +199,22 @@ def _read_csv(path: Path) -> dict[str, list[str]]:
     if twice:
         raise ValueError(f"{path}: the header names column(s) {twice} more than once")
     columns: dict[str, list[str]] = {name: [] for name in names}
-    for line, row in enumerate(reader, start=2):
+    lines = []
+    for row in reader:
+        line = reader.line_num  # (of the row's last line: a quoted cell may span lines)
         if not row:
             continue
+        lines.append(line)
         if len(row) != len(names):
             raise ValueError(f"{path}, line {line}: {len(row)} cells, header has {len(names)}")
         for name, cell in zip(names, row, strict=True):
             columns[name].append(cell)
     if not columns[names[0]]:
         raise ValueError(f"{path} has a header but no rows")
-    return columns
+    return columns, _Lines("line", np.asarray(lines))
 
 
-def _read_parquet(path: Path) -> dict[str, list]:
+def _read_parquet(path: Path) -> tuple[dict[str, list], _Lines]:
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -222,10 +226,25 @@ def _read_parquet(path: Path) -> dict[str, list]:
         raise ValueError(f"{path} is not a readable Parquet file ({exc})") from None
     if not table or not next(iter(table.values())):
         raise ValueError(f"{path} is empty")
-    return table
+    return table, _Lines("row", np.arange(1, len(next(iter(table.values()))) + 1))
 
 
-def _numeric(path: Path, name: str, cells: list) -> np.ndarray:
+@dataclass(frozen=True)
+class _Lines:
+    """Where a table's rows are in its file, for error messages: CSV lines, Parquet rows."""
+
+    unit: str
+    numbers: np.ndarray  # (rows,)
+
+    def name(self, rows: list[int] | np.ndarray) -> str:
+        """E.g. "line 7" or "lines [3, 9, ...]" for data rows (0-based)."""
+        at = [int(n) for n in self.numbers[np.asarray(rows, dtype=np.int64)[:5]]]
+        if len(rows) == 1:
+            return f"{self.unit} {at[0]}"
+        return f"{self.unit}s {at}{' ...' if len(rows) > 5 else ''}"
+
+
+def _numeric(path: Path, name: str, cells: list, lines: _Lines) -> np.ndarray:
     """A column as float64; empty cells (how most tools write NaN) are NaN."""
     cells = ["nan" if isinstance(c, str) and not c.strip() else c for c in cells]
     try:
@@ -236,13 +255,13 @@ def _numeric(path: Path, name: str, cells: list) -> np.ndarray:
             try:
                 float(c)
             except (TypeError, ValueError):
-                bad.append(i + 2)  # header is line 1
+                bad.append(i)
         raise ValueError(f"{path}: column {name!r} has {len(bad)} non-numeric cells "
-                         f"(lines {bad[:5]}{' ...' if len(bad) > 5 else ''})") from None
+                         f"({lines.name(bad)})") from None
 
 
 def _group(
-    path: Path, table: dict[str, list], id_column: str, time_column: str,
+    path: Path, table: dict[str, list], lines: _Lines, id_column: str, time_column: str,
     position_columns: list[str],
 ) -> tuple[list[str], list[tuple[np.ndarray, np.ndarray]], int]:
     """Rows → (times, positions) per flight id, flights in file order, and how many more
@@ -252,13 +271,15 @@ def _group(
     if missing:
         raise ValueError(f"{path}: missing columns {missing} (has {list(table)}); set "
                          "data.id_column / data.time_column / data.position_columns")
-    ids = np.asarray([str(v).strip() for v in table[id_column]])
-    times = _numeric(path, time_column, table[time_column])
-    pos = np.stack([_numeric(path, c, table[c]) for c in position_columns], axis=1)
+    # a null id (Parquet None, NaN) is no id: str() would make a flight named "None"
+    ids = np.asarray(["" if v is None or (isinstance(v, float) and math.isnan(v)) else
+                      str(v).strip() for v in table[id_column]])
+    times = _numeric(path, time_column, table[time_column], lines)
+    pos = np.stack([_numeric(path, c, table[c], lines) for c in position_columns], axis=1)
     if (ids == "").any():
-        row = int(np.flatnonzero(ids == "")[0])
-        raise ValueError(f"{path}: data row {row + 1} has no {id_column!r} (every row needs its "
-                         f"flight's id)")
+        rows = np.flatnonzero(ids == "")
+        raise ValueError(f"{path}: {len(rows)} rows have no {id_column!r} ({lines.name(rows)}; "
+                         f"every row needs its flight's id)")
     # one pass: the rows of each id in file order, the ids in order of first appearance
     names, first, which = np.unique(ids, return_index=True, return_inverse=True)
     rank = np.empty(len(names), dtype=np.int64)

@@ -102,6 +102,18 @@ def test_empty_cells_are_missing_positions_or_dropped_times(tmp_path):
     assert (summary["rows"], summary["rows_kept"], summary["flights_repaired"]) == (14, 13, 1)
 
 
+def test_a_parquet_row_without_an_id_is_an_error_not_a_flight_named_none(tmp_path):
+    import pandas as pd
+
+    ids = ["a"] * 12 + ["b"] * 12
+    ids[5] = ids[17] = None
+    path = tmp_path / "null_ids.parquet"
+    pd.DataFrame({"trajectory": ids, "t": np.arange(24) * 0.01, "x": 0.0, "y": 0.0,
+                  "z": 1.0}).to_parquet(path)
+    with pytest.raises(ValueError, match=r"2 rows have no 'trajectory' \(rows \[6, 18\];"):
+        load_flights(path)
+
+
 def test_parquet_nulls_are_missing_too(tmp_path):
     import pandas as pd
 
@@ -315,18 +327,23 @@ def test_loader_input_errors_name_the_problem(tmp_path):
     with pytest.raises(ValueError, match=r"the header names column\(s\) \['x'\] more than once"):
         load_flights(dup)
     no_id = tmp_path / "no_id.csv"
-    no_id.write_text("trajectory,t,x,y,z\n0,0.0,1,2,3\n ,0.01,1,2,3\n")
-    with pytest.raises(ValueError, match="data row 2 has no 'trajectory'"):
-        load_flights(no_id)
+    no_id.write_text("trajectory,t,x,y,z\n0,0.0,1,2,3\n\n ,0.01,1,2,3\n")
+    with pytest.raises(ValueError, match=r"1 rows have no 'trajectory' \(line 4;"):
+        load_flights(no_id)  # line 4 of the file: the blank line 3 counts
+    text = tmp_path / "text.csv"
+    text.write_text("trajectory,t,x,y,z\n\n\n\n0,0.00,1,2,3\n0,0.01,1,2,oops\n")
+    with pytest.raises(ValueError, match=r"column 'z' has 1 non-numeric cells \(line 6\)"):
+        load_flights(text)
     with pytest.raises(ValueError, match="min_observations must be an integer >= 1"):
         load_flights(dup, min_observations=0)
 
 
 def test_grouping_is_linear_and_keeps_each_flights_rows_in_file_order(tmp_path):
-    from datamodules.loaders import _group
+    from datamodules.loaders import _group, _Lines
 
     ids = ["b", "a", "b", "c", "a"]
     table = {"trajectory": ids, "t": ["0", "0", "1", "0", "1"], "x": ["1", "2", "3", "4", "5"]}
-    names, flights, scattered = _group(tmp_path, table, "trajectory", "t", ["x"])
+    lines = _Lines("line", np.arange(2, 7))
+    names, flights, scattered = _group(tmp_path, table, lines, "trajectory", "t", ["x"])
     assert names == ["b", "a", "c"] and scattered == 2  # 5 blocks of rows for 3 flights
     assert [f[1][:, 0].tolist() for f in flights] == [[1.0, 3.0], [2.0, 5.0], [4.0]]

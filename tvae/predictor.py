@@ -43,8 +43,9 @@ class Predictor:
     """Answers queries for one trained forecaster of any kind (`tvae.forecaster.KINDS`).
 
     Times are seconds on any clock. The trajectory starts at `t_start` (default: the first
-    observation time) and the model covers `horizon` seconds from there; observations and
-    prediction times outside [t_start, t_start + horizon] raise ValueError.
+    observation time) and the model covers `horizon` seconds from there; prediction times
+    outside [t_start, t_start + horizon] raise ValueError, as do observations that fall on no
+    grid step of it (more than half a step outside: each goes to its nearest step).
     One predictor serves one thread at a time (it keeps a random stream and weight caches):
     load one per thread.
     """
