@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from omegaconf import open_dict
+from omegaconf import OmegaConf, open_dict
 
 from tests.conftest import TINY
 from tvae import metrics as ev
@@ -135,6 +135,44 @@ def test_evaluate_predictor_checks_the_data(make_cfg):
     with open_dict(cfg):
         cfg.n_given = 60
     with pytest.raises(ValueError, match="n_given=60"):
+        evaluate_predictor(p, _line_flights(), cfg)
+
+
+@pytest.mark.parametrize("override, match", [
+    ("given=[-5,10]", "every entry of given must be >= 1, got -5"),
+    ("n_given=0", "n_given must be >= 1, got 0"),
+    ("latency_calls=0", "latency_calls must be >= 1"),
+    ("bootstrap.resamples=0", "bootstrap.resamples must be >= 1"),
+    ("bootstrap.level=1.5", r"bootstrap.level must be a number in \(0, 1\)"),
+    ("n_samples=1", "n_samples must be >= 2"),
+])
+def test_bad_scoring_settings_are_refused_before_any_model_runs(make_cfg, tmp_path, override,
+                                                                 match):
+    """A negative n would slice (all but the last 5 observations given) and score silently;
+    the others would fail deep inside scoring, after the data is loaded."""
+    cfg = make_cfg("ckpt=/no/such/model.ckpt", *_eval_overrides(tmp_path), override,
+                   config_name="eval")
+    with pytest.raises(ValueError, match=match):
+        evaluate(cfg)  # (before the checkpoint is looked for)
+
+
+def test_bad_compare_settings_are_refused_before_any_model_runs(make_cfg, tmp_path):
+    base = ["+models.a=/no/such/a.ckpt", *_eval_overrides(tmp_path)]
+    with pytest.raises(ValueError, match=r"reference='b' names none of the models.*\['a'\]"):
+        compare(make_cfg(*base, "reference=b", config_name="compare"))
+    with pytest.raises(ValueError, match=r"robustness takes \[dropped fraction, outlier "
+                                         r"fraction\] pairs in \[0, 1\].*got 0.5"):
+        compare(make_cfg(*base, "robustness=[0.5]", config_name="compare"))
+    with pytest.raises(ValueError, match="robustness takes"):
+        compare(make_cfg(*base, "robustness=[[0,2]]", config_name="compare"))
+
+
+def test_given_past_the_models_horizon_is_an_error():
+    p = _line_predictor()
+    cfg = OmegaConf.create({"n_given": 5, "given": [5, p.n_steps], "n_samples": 4, "seed": 0,
+                            "latency_calls": 1})
+    with pytest.raises(ValueError, match=f"given={p.n_steps} must be smaller than the model's "
+                                         f"horizon"):
         evaluate_predictor(p, _line_flights(), cfg)
 
 

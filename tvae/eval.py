@@ -26,6 +26,7 @@ from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
 from tvae.forecaster import flight_arrays
 from tvae.heldout import SeenFlightsError, check_unseen, run_split
 from tvae.predictor import Predictor, load_predictor
+from tvae.query import check_count, check_seed
 from tvae.report import END_STEPS, markdown_table, ratio_table, write_outputs
 
 log = logging.getLogger(__name__)
@@ -86,6 +87,21 @@ class FlightEvaluation:
             {k: float(np.median([p.latency_ms[k] for p in parts])) for k in parts[0].latency_ms})
 
 
+def check_settings(cfg: DictConfig) -> None:
+    """The scoring settings, checked before any data is read or model run (a bad one would
+    fail deep inside scoring, or silently score something else: a negative n slices)."""
+    check_count("n_given", cfg.n_given, minimum=1)
+    for n in cfg.get("given") or []:
+        check_count("every entry of given", n, minimum=1)
+    check_count("n_samples", cfg.n_samples, minimum=2)
+    check_count("latency_calls", cfg.latency_calls, minimum=1)
+    check_count("bootstrap.resamples", cfg.bootstrap.resamples, minimum=1)
+    level = cfg.bootstrap.level
+    if isinstance(level, bool) or not isinstance(level, int | float) or not 0 < level < 1:
+        raise ValueError(f"bootstrap.level must be a number in (0, 1), got {level!r}")
+    check_seed(cfg.seed)
+
+
 def score_predictor(predictor: Predictor, flights: list[tuple[np.ndarray, np.ndarray]],
                     ids: list[str], cfg: DictConfig) -> FlightEvaluation:
     """Forecast and score every flight given cfg.n_given observations and for each n of the
@@ -96,9 +112,10 @@ def score_predictor(predictor: Predictor, flights: list[tuple[np.ndarray, np.nda
                          f"D = {predictor.dim}")
     n_given = int(cfg.n_given)
     given = list(cfg.given) if cfg.get("given") else list(range(5, predictor.n_steps, 5))
-    if n_given >= predictor.n_steps:
-        raise ValueError(f"n_given={n_given} must be smaller than the model's horizon of "
-                         f"{predictor.n_steps} steps")
+    for name, n in [("n_given", n_given), *(("given", n) for n in given)]:
+        if n >= predictor.n_steps:
+            raise ValueError(f"{name}={n} must be smaller than the model's horizon of "
+                             f"{predictor.n_steps} steps")
     longest = max(metrics.usable_lengths(flights, predictor.horizon))
     vs_given = {n: scoring.score_flights(predictor, flights, n, cfg.n_samples, cfg.seed)
                 for n in given if n < longest}
@@ -123,9 +140,9 @@ def summarise(evaluation: FlightEvaluation, predictor: Predictor,
                    for n, s in evaluation.vs_given.items() if s.scored()})
     level, resamples = float(cfg.bootstrap.level), int(cfg.bootstrap.resamples)
 
-    def value(name: str) -> float:
+    def value(name: str) -> float:  # NaN where nothing was scored (no flight that long)
         sums, counts = totals[name]
-        return float(sums.sum() / counts.sum())
+        return float(sums.sum() / counts.sum()) if counts.sum() else float("nan")
 
     def ci(name: str) -> list[float]:
         if np.count_nonzero(totals[name][1]) < 2:  # one scored flight: no interval
@@ -236,6 +253,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     if len(refs) != 1:
         raise ValueError("give exactly one model to evaluate: ckpt=<checkpoint path> or "
                          "run_id=<MLflow run id>")
+    check_settings(cfg)
     ckpt, run_id = resolve_model(refs[0], cfg.tracking_uri)
     predictor = load_predictor(ckpt)
     flights, ids, split = _flights(cfg)
@@ -260,6 +278,15 @@ def compare(cfg: DictConfig) -> dict[str, dict]:
     if not models and not saved:
         raise ValueError("nothing to compare: give +models.<name>=<ckpt or run id>, "
                          "experiment_tag=<tag> or +results.<name>=<results.json>")
+    check_settings(cfg)
+    reference = cfg.get("reference")
+    if reference and reference not in {*models, *saved}:
+        raise ValueError(f"reference={reference!r} names none of the models compared: "
+                         f"{sorted({*models, *saved})}")
+    robustness = _robustness_rows(cfg.get("robustness"))
+    if robustness and not models:
+        raise ValueError("robustness needs models to run (+models.<name>=...), not saved "
+                         "results")
     results = {name: _saved_result(path, name) for name, path in saved.items()}
     if models:
         flights, ids, split = _flights(cfg)
@@ -270,17 +297,14 @@ def compare(cfg: DictConfig) -> dict[str, dict]:
             results[name] = evaluate_predictor(load_predictor(ckpt), flights, cfg, ids)
     out = Path(cfg.output_dir)
     files = write_outputs(results, out)
-    if cfg.get("reference"):
+    if reference:
         files.append(out / "ratios.md")
-        files[-1].write_text(ratio_table(results, cfg.reference, cfg.bootstrap.level,
+        files[-1].write_text(ratio_table(results, reference, cfg.bootstrap.level,
                                          cfg.bootstrap.resamples, cfg.seed))
         log.info("\n%s", files[-1].read_text())
-    if cfg.get("robustness"):
-        if not models:
-            raise ValueError("robustness needs models to run (+models.<name>=...), not saved "
-                             "results")
+    if robustness:
         files.append(out / "robustness.md")
-        files[-1].write_text(robustness_table(models, flights, cfg))
+        files[-1].write_text(robustness_table(models, flights, robustness, cfg))
         log.info("\n%s", files[-1].read_text())
     if cfg.log_to_mlflow:
         _log_to_mlflow(cfg.tracking_uri, cfg.task_name, None, {}, files,
@@ -312,6 +336,7 @@ def cross_validate(cfg: DictConfig) -> dict[str, Any]:
     from tvae.train import run_training  # training is what cross-validation repeats
 
     settings = OmegaConf.merge({"n_given": cfg.n_given, "n_samples": cfg.n_samples}, cfg.eval)
+    check_settings(settings)
     data = instantiate(cfg, "data")
     if not isinstance(data, RealDataModule):
         raise ValueError("eval.folds cross-validates recorded flights: use data=real (a "
@@ -347,14 +372,30 @@ def cross_validate(cfg: DictConfig) -> dict[str, Any]:
     return result
 
 
-def robustness_table(models: dict[str, str], flights, cfg: DictConfig) -> str:
+def _robustness_rows(rows: Any) -> list[tuple[float, float]]:
+    """cfg.robustness as (dropped fraction, outlier fraction) pairs, checked."""
+    if not rows:
+        return []
+    pairs = []
+    for row in rows:
+        pair = list(row) if isinstance(row, list | tuple) or OmegaConf.is_list(row) else [row]
+        if len(pair) != 2 or not all(isinstance(x, int | float) and not isinstance(x, bool)
+                                     and 0 <= x <= 1 for x in pair):
+            raise ValueError(f"robustness takes [dropped fraction, outlier fraction] pairs "
+                             f"in [0, 1], e.g. robustness=[[0,0],[0.1,0]], got {row!r}")
+        pairs.append((float(pair[0]), float(pair[1])))
+    return pairs
+
+
+def robustness_table(models: dict[str, str], flights, rows: list[tuple[float, float]],
+                     cfg: DictConfig) -> str:
     """Mean future error given n_given observations when those are corrupted: one row per
-    (missing rate, outlier rate) of cfg.robustness, one column per model."""
+    (missing rate, outlier rate) of `rows`, one column per model."""
     names = list(models)
     predictors = {n: load_predictor(resolve_model(models[n], cfg.tracking_uri)[0]) for n in names}
     lines = ["| dropped given obs | outliers in given obs | " + " | ".join(names) + " |",
              "|---|---|" + "---|" * len(names)]
-    for missing, outliers in cfg.robustness:
+    for missing, outliers in rows:
         cells = []
         for n in names:
             s = metrics.forecast_flights(predictors[n], flights, cfg.n_given, cfg.n_samples,
