@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import tvae
-from tvae.export import METADATA_KEYS, main
+from tvae.export import CHECKSUM_KEY, METADATA_KEYS, export_onnx, main
 
 pytest.importorskip("onnxruntime")
 
@@ -149,3 +149,39 @@ def test_a_missing_optional_runtime_names_its_extra():
 
     with pytest.raises(ImportError, match=r"'onnx' extra \(pip install -e '\.\[onnx\]'"):
         optional_module("no_such_runtime_here", "onnx")
+
+
+def test_damaged_weights_or_a_missing_checksum_are_errors_not_other_forecasts(tmp_path,
+                                                                               exported):
+    """ONNX Runtime runs a model whose weight bytes were damaged without a word: the export's
+    SHA-256 (in its metadata) catches it, and a file without one is refused."""
+    import onnx
+
+    data = bytearray(exported.read_bytes())
+    middle = len(data) // 2  # inside the weights: the graph and metadata are small
+    data[middle:middle + 64] = bytes(b ^ 0xFF for b in data[middle:middle + 64])
+    damaged = tmp_path / "flipped.onnx"
+    damaged.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="flipped.onnx is damaged: its bytes do not match"):
+        tvae.load_predictor(damaged)
+    model = onnx.load(str(exported))
+    entries = [(e.key, e.value) for e in model.metadata_props if e.key != CHECKSUM_KEY]
+    del model.metadata_props[:]
+    for k, v in entries:
+        entry = model.metadata_props.add()
+        entry.key, entry.value = k, v
+    unsigned = tmp_path / "unsigned.onnx"
+    onnx.save(model, str(unsigned))
+    with pytest.raises(ValueError, match="carries no checksum"):
+        tvae.load_predictor(unsigned)
+
+
+def test_export_takes_a_checkpoint_not_an_export_and_eval_says_so_too(tmp_path, exported):
+    with pytest.raises(ValueError, match="is already an ONNX export: tvae-export takes"):
+        export_onnx(exported, tmp_path / "again.onnx")
+    from tvae.checkpoint import read_checkpoint
+
+    with pytest.raises(ValueError, match="is an ONNX export, not a tvae checkpoint"):
+        read_checkpoint(exported)  # (what tvae-eval, -compare and -calibrate read)
+    with pytest.raises(TypeError, match="load_predictor takes a path"):
+        tvae.load_predictor(None)

@@ -23,9 +23,16 @@ FORMAT_VERSION = 2  # 2: hyper_parameters = {kind, config, val_given}
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """Load and check a tvae checkpoint; ValueError if the file is not one."""
+    if not isinstance(path, str | Path):
+        raise TypeError(f"a checkpoint is named by a path (str or Path), got "
+                        f"{type(path).__name__}")
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint file at {path}")
+    if path.suffix.lower() == ".onnx":
+        raise ValueError(f"{path} is an ONNX export, not a tvae checkpoint: this needs the "
+                         f"checkpoint (.ckpt) it was exported from (load_predictor runs "
+                         f"exports)")
     _check_archive(path)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)

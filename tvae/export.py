@@ -15,6 +15,7 @@ callers blend the means themselves.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import sys
 import warnings
@@ -41,6 +42,10 @@ SIGNATURE = ("values (B, T, D) float32 metres, zero where unobserved; mask (B, T
 
 
 MIN_OPSET = 13
+# metadata entry holding the SHA-256 (hex, a JSON string like every entry) of the file as
+# written with _UNSIGNED in its place
+CHECKSUM_KEY = "sha256"
+_UNSIGNED = "unsigned-" + "." * 55  # as long as a hex SHA-256: 64 characters
 
 
 def _highest_opset() -> int:
@@ -67,6 +72,9 @@ def export_onnx(ckpt: str | Path, out: str | Path, opset: int = 17) -> Path:
 
     from tvae.predictor import load_predictor
 
+    if Path(ckpt).suffix.lower() == ".onnx":
+        raise ValueError(f"ckpt={ckpt} is already an ONNX export: tvae-export takes the "
+                         f"checkpoint (.ckpt) to export")
     predictor = load_predictor(ckpt)
     if predictor.kind != "tvae":
         raise ValueError(f"{ckpt}: only tvae models export to ONNX, this is a {predictor.kind}")
@@ -103,11 +111,32 @@ def export_onnx(ckpt: str | Path, out: str | Path, opset: int = 17) -> Path:
             "dim": cfg.dim, "dt": cfg.dt, "latent_dim": cfg.latent_dim, "loc": list(cfg.loc),
             "scale": list(cfg.scale), "noise_var": net.noise_var.detach().tolist(),
             "signature": SIGNATURE}
-    for key in METADATA_KEYS:
+    for key in (*METADATA_KEYS, CHECKSUM_KEY):
         entry = model.metadata_props.add()
-        entry.key, entry.value = key, json.dumps(meta[key])
-    onnx.save(model, str(out))
+        entry.key, entry.value = key, json.dumps(meta.get(key, _UNSIGNED))
+    data = model.SerializeToString()
+    if data.count(_UNSIGNED.encode()) != 1:  # (a weight would have to spell it out)
+        raise ValueError("the export's checksum cannot be placed: export again")
+    digest = hashlib.sha256(data).hexdigest()
+    tmp = out.with_name(out.name + ".part")  # a crash mid-write leaves no half model
+    tmp.write_bytes(data.replace(_UNSIGNED.encode(), digest.encode()))
+    tmp.replace(out)
     return out
+
+
+def _check_digest(path: Path, data: bytes, digest: Any) -> None:
+    """The SHA-256 that `export_onnx` put in the metadata must be the file's (taken with the
+    digest's place blank): ONNX Runtime loads a model whose weights were damaged in a copy
+    without a word, and predicts with the wrong weights."""
+    if not isinstance(digest, str):
+        raise ValueError(f"{path} carries no checksum (metadata {CHECKSUM_KEY!r}): it was not "
+                         f"written by this tvae-export; export the checkpoint again")
+    if len(digest) != len(_UNSIGNED) or data.count(digest.encode()) != 1 or \
+            hashlib.sha256(data.replace(digest.encode(), _UNSIGNED.encode())).hexdigest() \
+            != digest:
+        raise ValueError(f"{path} is damaged: its bytes do not match the checksum written "
+                         f"with it (a corrupted copy or an interrupted transfer); copy or "
+                         f"export it again")
 
 
 class OnnxForecaster:
@@ -152,6 +181,7 @@ class OnnxForecaster:
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{path}: its tvae metadata is damaged ({exc}); export the "
                              f"checkpoint again with tvae-export") from None
+        _check_digest(path, model, _json(meta.get(CHECKSUM_KEY)))
         self.latent_dim = self.config.latent_dim
         self.anchor = PhysicsAnchor.of(self.config)  # applied by the predictor, in Python
 

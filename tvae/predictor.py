@@ -252,6 +252,9 @@ def load_predictor(
     TVAE's decoder layers after the first (faster on CPUs with AMX or on GPUs; see README for
     the rounding).
     """
+    if not isinstance(path, str | Path):
+        raise TypeError(f"load_predictor takes a path (str or Path) to a checkpoint or an "
+                        f"ONNX export, got {type(path).__name__}")
     if dtype not in _COMPUTE_DTYPES:
         raise ValueError(f"dtype must be one of {sorted(_COMPUTE_DTYPES)}, got {dtype!r}")
     device = check_device(device)
