@@ -134,6 +134,20 @@ def test_cli_refuses_data_on_another_grid(tiny_run, make_cfg, tmp_path):
     assert not (tmp_path / "x.ckpt").exists()
 
 
+@pytest.mark.parametrize("override, match", [
+    ("temperature=1e9", r"temperature must be a number in \[0.01, 100\].*got 1000000000.0"),
+    ("temperature=abc", r"temperature must be a number .*got 'abc'"),
+    ("temperature=0", "temperature must be a number in"),
+    ("out={tmp}/cal.onnx", "names an ONNX file, but a calibrated model is a checkpoint"),
+])
+def test_bad_cli_settings_are_refused_before_the_data_is_read(tiny_run, make_cfg, tmp_path,
+                                                               override, match):
+    cfg = make_cfg("ckpt=/no/such/best.ckpt", override.format(tmp=tmp_path),
+                   config_name="calibrate")
+    with pytest.raises(CalibrationError, match=match):
+        calibrate(cfg)  # (before the checkpoint is looked for)
+
+
 def test_errors_name_the_problem(tiny_run, val_flights, tmp_path):
     other = _variant(tiny_run["ckpt"], tmp_path / "lstm.ckpt", kind="lstm")
     with pytest.raises(CalibrationError, match="lstm model has no latent temperature"):

@@ -186,13 +186,22 @@ def _unreachable(cover: _Coverage, side: str) -> CalibrationError:
         f"{min(seen):.1%} to {max(seen):.1%} (given {list(cover.given)}); {why}")
 
 
+def check_temperature(temperature: Any) -> float:
+    """A τ given by hand: a number in the fit's range [TAU_MIN, TAU_MAX] (beyond it the
+    forecasts are degenerate or spread over kilometres), else a CalibrationError."""
+    if isinstance(temperature, bool) or not isinstance(temperature, int | float) or \
+            not TAU_MIN <= temperature <= TAU_MAX:
+        raise CalibrationError(f"temperature must be a number in [{TAU_MIN:g}, {TAU_MAX:g}] "
+                               f"(the range the fit searches), got {temperature!r}")
+    return float(temperature)
+
+
 def set_temperature(config: dict[str, Any], state: dict[str, Any], flights: Flights,
                     temperature: float, given: Sequence[int] = (10, 30, 50),
                     n_samples: int = 30, seed: int = 0, repeats: int = 8) -> Calibration:
     """No fit: τ set by hand, with the validation coverage before and after, measured as
     `fit_temperature` does."""
-    if not 0 < float(temperature) < float("inf"):
-        raise CalibrationError(f"temperature must be a positive number, got {temperature}")
+    check_temperature(temperature)
     cover = _Coverage(config, state, flights, given, n_samples, seed, repeats)
     tau0 = float(config[KEY])
     return Calibration(float(temperature), tau0, cover(tau0), cover(float(temperature)),
@@ -257,6 +266,11 @@ def calibrate(cfg: DictConfig) -> Calibration:
         raise ValueError("give the checkpoint to calibrate: ckpt=<checkpoint path>")
     ckpt = Path(cfg.ckpt)
     out = Path(cfg.out) if cfg.get("out") else ckpt.with_name(f"{ckpt.stem}.calibrated.ckpt")
+    if out.suffix.lower() == ".onnx":
+        raise CalibrationError(f"out={out} names an ONNX file, but a calibrated model is a "
+                               f"checkpoint: write a .ckpt, then export it with tvae-export")
+    if cfg.get("temperature") is not None:  # checked before the data is read
+        check_temperature(cfg.temperature)
     saved = read_checkpoint(ckpt)
     config, _ = tvae_parts(saved, str(ckpt))  # before any data is read
     flights = _flights(cfg, config, ckpt, saved.get("mlflow_run_id"))
