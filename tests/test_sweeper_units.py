@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import signal
 import sys
 import time
@@ -157,6 +158,18 @@ def test_the_summary_command_names_the_studies_when_one_is_unknown(tmp_path, cap
     assert "no study 'tvae_size' in" in err and "the studies there: tvae_sizes" in err
     sweeps_main(["tvae_sizes", "--storage", storage])
     assert "study 'tvae_sizes': 0 trials" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("storage, match", [
+    ("bogus://x", "study storage 'bogus://x' cannot be opened: Can't load plugin"),
+    ("sqlite:///{tmp}/none.db", "no study database at .*none.db"),
+])
+def test_the_summary_command_names_a_storage_it_cannot_read_and_creates_none(
+        tmp_path, capsys, storage, match):
+    with pytest.raises(SystemExit):
+        sweeps_main(["--storage", storage.format(tmp=tmp_path)])
+    assert re.search(match, capsys.readouterr().err)
+    assert not (tmp_path / "none.db").exists()
 
 
 def test_the_prediction_cost_is_a_deterministic_count_growing_with_the_samples(tiny_run):

@@ -22,6 +22,7 @@ import warnings
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import optuna
@@ -257,8 +258,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--storage", default=None, help="default: paths.optuna_storage")
     args = parser.parse_args(argv)
     storage = args.storage or default_storage()
-    with sqlite_creation_lock(storage):
-        names = optuna.get_all_study_names(storage)
+    import sqlalchemy.exc
+
+    database = storage.partition("?")[0].removeprefix("sqlite:///")
+    if storage.startswith("sqlite:///") and database not in ("", ":memory:") and \
+            not Path(database).is_file():  # (reading must not create one)
+        parser.error(f"no study database at {database} (storage {storage!r})")
+    try:
+        with sqlite_creation_lock(storage):
+            names = optuna.get_all_study_names(storage)
+    except (sqlalchemy.exc.ArgumentError, sqlalchemy.exc.OperationalError,
+            sqlalchemy.exc.NoSuchModuleError, ModuleNotFoundError) as exc:
+        parser.error(f"study storage {storage!r} cannot be opened: "
+                     f"{str(exc).strip().splitlines()[0]}")
     if args.study is None:
         print("\n".join(names) if names else f"no studies in {storage}")
     elif args.study not in names:
