@@ -24,6 +24,7 @@ from hydra_plugins.tvae_sweeper.sweeper import (
     _Processes,
     _signal_name,
     config_arguments,
+    over_failure_budget,
 )
 from tvae.checkpoint import read_checkpoint
 from tvae.sweep_job import LAST_CHECKPOINT, SweepTrial, prediction_flops
@@ -296,6 +297,14 @@ def test_a_slot_job_killed_by_a_signal_ends_its_run_failed_and_is_retried(tmp_pa
     assert study.ask().number == 1  # the waiting retry
     assert sweeper._settle(study, storage, 1, signal.SIGKILL) == (TrialState.FAIL, False)
     assert len(study.trials) == 2
+
+
+def test_the_failure_budget_counts_the_retries_of_killed_jobs_as_trials_on_top():
+    """max_failure_rate=0.5 of n_trials=4: two failures are within it, three are not; two
+    retries of killed jobs (run on top of the 4) widen the base to 6, so three are within."""
+    assert not over_failure_budget(2, 0.5, 4, 0) and over_failure_budget(3, 0.5, 4, 0)
+    assert not over_failure_budget(3, 0.5, 4, 2) and over_failure_budget(4, 0.5, 4, 2)
+    assert over_failure_budget(1, 0.0, 4, 3)  # no failure allowed: the first stops it
 
 
 def test_a_job_stopped_by_sigterm_counts_as_killed_and_any_signal_has_a_name():

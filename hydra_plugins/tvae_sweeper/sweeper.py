@@ -55,6 +55,14 @@ PLACEMENT = ("paths.", "logger.", "sweep_", "data.path=", "data.num_workers=",
              "trainer.num_nodes=")
 
 
+def over_failure_budget(failed: int, max_failure_rate: float, n_trials: int,
+                        retries: int) -> bool:
+    """More failed trials than the budget allows: max_failure_rate of the trials this sweep
+    runs, n_trials plus the retries of its killed jobs (a retry is a trial run on top, so a
+    killed job does not eat into the others' budget)."""
+    return failed > max_failure_rate * (n_trials + retries)
+
+
 class SweepStoppedError(CompactHydraException, RuntimeError):
     """More trials failed than the failure budget allows."""
 
@@ -156,7 +164,8 @@ class TvaeSweeper(Sweeper):
                         state, retried = self._settle(study, storage, number, killed_by)
                         failed += state == TrialState.FAIL
                         retries += retried
-                        over_budget = failed > self.max_failure_rate * (self.n_trials + retries)
+                        over_budget = over_failure_budget(failed, self.max_failure_rate,
+                                                          self.n_trials, retries)
             except SystemExit as exc:  # SIGTERM in a job of this process (n_jobs=1): preempted
                 preempted = exc.code == SIGTERM_EXIT
                 raise
