@@ -43,8 +43,9 @@ class Augmentation:
             raise ValueError("outlier_low and outlier_high must have one entry per dimension")
         if not 0.0 <= self.rotation_deg <= 180.0:
             raise ValueError(f"rotation_deg must be in [0, 180], got {self.rotation_deg}")
-        if any(t < 0 for t in self.translation):
-            raise ValueError(f"translation ranges must be >= 0, got {self.translation}")
+        if not all(0 <= t < math.inf for t in self.translation):  # (NaN compares False)
+            raise ValueError(f"translation ranges must be finite and >= 0, got "
+                             f"{self.translation}")
 
     def moves(self) -> bool:
         return self.rotation_deg > 0 or any(t > 0 for t in self.translation)

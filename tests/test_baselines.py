@@ -18,6 +18,7 @@ from tvae.forecaster import build_forecaster
 from tvae.nets.lstm import LSTMConfig, RecurrentForecaster
 from tvae.physics import BallPhysics
 from tvae.physics.fit import draw_coefficients, fit_ball_physics, polynomial_posterior
+from tvae.physics.forecaster import PhysicsConfig, PhysicsForecaster
 from tvae.predictor import Predictor, load_predictor, predictor_from_module
 from tvae.train import train
 
@@ -93,6 +94,38 @@ def test_gross_outliers_are_left_out_of_the_physics_fit(monkeypatch, gate, most)
     bad[29] += [0.0, 0.5, -0.7]
     moved = np.abs(p.predict(f.times[:30], bad, f.times[30:], seed=0).mean - clean).max()
     assert moved < most if most is not None else moved > 0.1
+
+
+@pytest.mark.parametrize("n_given", [78, 80, 90])
+def test_a_bounce_is_seen_while_the_ball_is_still_near_the_table(n_given):
+    """Flight 0 of this noise-free simulation bounces at grid step 76. Given 78 or 80 steps the
+    ball has risen less than the 5 cm band: the fit must stop before the contact (with the
+    kink inside, it predicted a second bounce: 9 cm off); given 90 it fits after it."""
+    flight = BallSimulator(noise_std=0.0).simulate(20, seed=3)[0]
+    values = torch.tensor(flight.positions[:216])[None]
+    mask = torch.zeros(1, 216, dtype=torch.bool)
+    mask[0, :n_given] = True
+    f = PhysicsForecaster(PhysicsConfig(n_steps=216, dim=3, dt=1 / 180, loc=(0, 0, 0),
+                                        scale=(1, 1, 1), fit_parameters=False))
+    path = f.mean_path(values, mask)[0]
+    assert np.linalg.norm(path[n_given:] - flight.positions[n_given:216], axis=1).max() < 0.01
+    assert f._posteriors(values, mask).bounced[0] == (n_given >= 90)
+
+
+def test_a_noisy_height_above_the_table_band_while_falling_is_no_bounce():
+    """One height reading above the band just before the contact (1 cm noise does that) must
+    not end the ball's stay near the table: the contact is its lowest point after it."""
+    f = PhysicsForecaster(PhysicsConfig(n_steps=216, dim=3, dt=1 / 180, loc=(0, 0, 0),
+                                        scale=(1, 1, 1), fit_parameters=False))
+    t = np.arange(40) / 180
+    z = np.abs(1.5 * (t - t[20]))  # down to the table at index 20 and up again, 0.8 cm a step
+    z[17] = 0.053  # above the band while still falling (really 2.5 cm)
+    assert f._contact(z) == (20, True)
+    assert f._contact(z[:22]) == (20, False)  # risen 0.8 cm: may be a bounce, not seen one
+    assert f._contact(0.5 + z) is None  # never near the table
+    spike = 0.5 + z
+    spike[10] = 0.0  # one outlier on the table is no bounce
+    assert f._contact(spike) is None
 
 
 def test_physics_predictor_needs_enough_observations():

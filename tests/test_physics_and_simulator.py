@@ -65,7 +65,8 @@ def test_integrate_batches_over_leading_axes():
 
 
 @pytest.mark.parametrize(
-    "kwargs", [{"drag": -1}, {"bounce": (1, 1)}, {"max_bounces": -1}, {"table_z": float("nan")}]
+    "kwargs", [{"drag": -1}, {"bounce": (1, 1)}, {"max_bounces": -1}, {"table_z": float("nan")},
+               {"gravity": -9.8}, {"gravity": float("inf")}]
 )
 def test_physics_rejects_bad_parameters(kwargs):
     with pytest.raises(ValueError):
@@ -427,6 +428,7 @@ def test_spin_is_in_the_flights_frame_and_turned_flights_mirror_the_others():
     ({"physics": {"max_bounces": [0, 2]}}, "max_bounces"),
     ({"physics": {"spin": 1.0}}, "no parameter"),
     ({"physics": {"friction": -0.1}}, "friction"),
+    ({"physics": {"gravity": [-9.8, 9.8]}}, "gravity must be a finite number >= 0"),
     ({"drop_rate": 1.0}, "drop_rate"),
     ({"rate_hz": [0.0, 100.0]}, "rate_hz"),
     ({"spin": [1.0, 2.0]}, "spin must be 3 numbers"),

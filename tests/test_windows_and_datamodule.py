@@ -81,7 +81,9 @@ def test_rotation_and_translation_are_rigid():
 
 
 @pytest.mark.parametrize("kwargs", [{"missing_rate": 1.0}, {"outlier_rate": -0.1},
-                                    {"rotation_deg": 400}])
+                                    {"rotation_deg": 400}, {"translation": (float("nan"), 0, 0)},
+                                    {"translation": (float("inf"), 0, 0)},
+                                    {"translation": (-0.1, 0, 0)}])
 def test_bad_augmentation_is_rejected(kwargs):
     with pytest.raises(ValueError):
         Augmentation(**kwargs)

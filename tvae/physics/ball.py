@@ -3,8 +3,12 @@ a horizontal table plane.
 
 This is the one implementation of the ball model (Mülling et al. 2011, extended by spin). The
 simulator (`datamodules.simulator`) generates data with it and the physics baseline predicts
-with it, so on simulated data the baseline is exactly the data-generating model. What a bounce
-does to velocity and spin is in `tvae.physics.bounce`.
+with it, so on simulated data with the simulator's parameters (`fit_parameters=False`) the
+baseline is the data-generating model but for spin, which it does not estimate; parameters
+fitted from flights (`tvae.physics.fit`, polynomial fits under drag) are biased by a few per
+cent. What a bounce does to velocity and spin is in `tvae.physics.bounce`; one bounce per
+integration step is resolved, so a ball left rebounding by less than a step (coming to rest
+with many bounces allowed) ends below the table.
 """
 
 from __future__ import annotations
@@ -58,9 +62,11 @@ class BallPhysics:
                 raise ValueError(f"{name} must be a finite number >= 0, got {value}")
         if len(self.bounce) != 3 or not all(0 <= b <= 2 for b in self.bounce):
             raise ValueError(f"bounce must be three factors in [0, 2], got {self.bounce}")
-        if not np.isfinite(self.table_z) or not np.isfinite(self.gravity):
-            raise ValueError(f"table_z and gravity must be finite, got {self.table_z}, "
-                             f"{self.gravity}")
+        if not np.isfinite(self.table_z):
+            raise ValueError(f"table_z must be finite, got {self.table_z}")
+        if not (np.isfinite(self.gravity) and self.gravity >= 0):
+            raise ValueError(f"gravity must be a finite number >= 0 (m/s², it pulls along "
+                             f"-z), got {self.gravity}")
         bounces = self.max_bounces
         if not isinstance(bounces, numbers.Real) or int(bounces) != bounces or bounces < 0:
             raise ValueError(f"max_bounces must be an integer >= 0, got {bounces}")

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from numpy.lib.stride_tricks import sliding_window_view
 from torch import nn
 
 from tvae.forecaster import ForecasterConfig, sampled_steps
@@ -32,6 +33,9 @@ INTEGRATION_STEP = 0.08
 # outlier: 10 stds of the default 1 cm noise, several times what drag adds to a quadratic over
 # 30 observations
 OUTLIER_GATE = 0.1
+# heights this close above the table (m) may be a bounce's: a 40 mm ball's centre touches at
+# table_z, and a 1 cm-noisy height there reads up to a few cm
+BOUNCE_BAND = 0.05
 
 
 @dataclass(frozen=True)
@@ -133,8 +137,9 @@ class PhysicsForecaster(nn.Module):
 
     def loss_terms(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Predictive NLL of the observed future after each window's cut (diagonal Gaussian of
-        the samples plus the sensor noise), per trajectory; windows with fewer given
-        observations than the fit needs are left out."""
+        the samples plus the sensor noise), per trajectory. A cut before the fit's minimum
+        (degree + 1 steps) is moved to it, so that every window is scored (from there on);
+        windows with fewer observations than that even so are left out."""
         values, mask = batch["values"], batch["mask"]
         cut = torch.clamp(batch["cut"], min=self.min_observations)
         steps = torch.arange(mask.shape[1], device=mask.device)
@@ -154,26 +159,47 @@ class PhysicsForecaster(nn.Module):
     def fit_window(self, idx: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, int]:
         """Grid steps to fit and the number of bounces before them (0 or 1): the first n_fit
         given ones (window "first", taken as before any bounce), or the last n_fit after a
-        bounce seen among them (window "recent").
-
-        A bounce is seen when the ball comes down within 5 cm of the table and leaves that band
-        upwards; its lowest point there is the contact. The points next to the contact are
-        left out; with too few points after it, the points before it are used.
-        """
+        bounce seen among them (window "recent", `_contact`). The points next to the contact
+        are left out; with too few points after it, the points before it are used."""
         if self.window == "first":
             return idx[: self.n_fit], 0
-        near = z < self.physics.table_z + 0.05
-        entries = np.flatnonzero(near[1:] & ~near[:-1]) + 1  # came down into the band
-        if len(entries):
-            first = int(entries[0])
-            left = np.flatnonzero(~near[first:])
-            if len(left) and z[first + left[0]] > self.physics.table_z:
-                k = first + int(np.argmin(z[first: first + left[0]]))
-                after = idx[k + 2:]
-                if len(after) >= max(self.min_observations, 5):
-                    return after[-self.n_fit:], 1
-                idx = idx[: max(k - 1, self.min_observations)]
+        contact = self._contact(z)
+        if contact is not None:
+            k, rose = contact
+            after = idx[k + 2:]
+            if rose and len(after) >= max(self.min_observations, 5):
+                return after[-self.n_fit:], 1
+            idx = idx[: max(k - 1, self.min_observations)]
         return idx[-self.n_fit:], 0
+
+    def _contact(self, z: np.ndarray) -> tuple[int, bool] | None:
+        """Where a bounce is or may be among heights z (N,): the index of its lowest observed
+        point and whether the ball was seen rising from it; None where the ball did not come
+        down near the table.
+
+        Heights are first taken as running medians of three (one outlier is no bounce). The
+        ball comes down into the band BOUNCE_BAND above the table; the lowest point of its
+        first stay there (until three heights in a row are above the band), or the lowest
+        height next to it (a median flattens the minimum), is the candidate,
+        if the ball came down to it by more than 3 noise stds, and the bounce is seen once
+        the ball rose from it by as much: a noisy height above the band while still descending
+        is no bounce, and a ball that bounced but is still inside the band is one."""
+        if len(z) < 5:
+            return None
+        smooth = np.median(sliding_window_view(np.r_[z[0], z, z[-1]], 3), axis=1)  # (N,)
+        near = np.flatnonzero(smooth < self.physics.table_z + BOUNCE_BAND)
+        if not len(near):
+            return None
+        start = int(near[0])
+        above = smooth[start:] >= self.physics.table_z + BOUNCE_BAND
+        left = np.flatnonzero(above[:-2] & above[1:-1] & above[2:])
+        end = start + int(left[0]) if len(left) else len(z)
+        k = start + int(np.argmin(smooth[start:end]))
+        k += int(np.argmin(z[max(k - 1, 0):k + 2])) - (k > 0)  # the lowest height next to it
+        margin = 3 * self.noise_std
+        if k < 2 or smooth[:k].max() - smooth[k] <= margin:
+            return None
+        return k, k < len(z) - 2 and smooth[k + 1:].max() - smooth[k] > margin
 
     def sample(self, values: torch.Tensor, mask: torch.Tensor, n_samples: int,
                generator: torch.Generator | None = None,
