@@ -1,8 +1,11 @@
 """`model.init_from`: a fine-tuned model starts from the loaded weights; mismatches are errors
 that name what differs."""
 
+from pathlib import Path
+
 import pytest
 import torch
+from omegaconf import open_dict
 
 from tests.conftest import TINY
 from tvae.config import instantiate
@@ -107,3 +110,11 @@ def test_fine_tuning_trains_on_from_the_checkpoint(tiny_run, make_cfg):
     source = load_predictor(tiny_run["ckpt"]).forecaster
     assert tuned.config == source.config  # same network and scaling, new weights
     assert not _same_samples(tuned, source, source.config.n_steps)
+    # resuming it: its standardisation is the pre-trained model's, not this data's, and that
+    # is no reason to refuse (it was)
+    last = Path(result.best_checkpoint).with_name("last.ckpt")
+    with open_dict(cfg):
+        cfg.trainer.max_epochs, cfg.ckpt_path = 2, str(last)
+    resumed = run_training(cfg)
+    assert torch.load(Path(resumed.best_checkpoint).with_name("last.ckpt"),
+                      weights_only=True)["epoch"] == 1

@@ -31,6 +31,7 @@ from tvae.config import (
     instantiate,
     silence_benign_warnings,
 )
+from tvae.finetune import SCALING
 from tvae.forecaster import FlightData, build_forecaster, flight_arrays
 from tvae.heldout import (
     PRETRAINED,
@@ -295,7 +296,12 @@ def _resume_checkpoint(ckpt_path: str | None, model: ForecastModule,
     ckpt = read_checkpoint(ckpt_path)
     if split is not None:  # (simulated data has no flight ids to compare)
         check_same_split(run_split(ckpt_path), split, f"ckpt_path={ckpt_path}")
-    check_resumable(ckpt_path, ckpt, model.hparams)
+    hparams = dict(model.hparams)
+    if model.pretrained is not None and not model.pretrained.refit_scaling:
+        # a fine-tuned run standardises as its pre-trained model did, not as this data does
+        stored = ckpt["hyper_parameters"]["config"]
+        hparams["config"] = {**hparams["config"], **{k: stored.get(k) for k in SCALING}}
+    check_resumable(ckpt_path, ckpt, hparams)
     return ckpt
 
 
