@@ -46,6 +46,15 @@ def test_a_run_records_config_curves_checkpoint_and_figure(tiny_run):
     assert tiny_run["metrics"]["best/val/loss"] == pytest.approx(min(history), rel=1e-6)
 
 
+def test_a_one_epoch_run_uploads_its_last_checkpoint_too(make_cfg, tmp_path):
+    """The test on best.ckpt restores the checkpoint callback's state saved in it, which does
+    not know last.ckpt yet when the best epoch is the first: it was left out of MLflow."""
+    train(make_cfg(*TINY, "trainer.max_epochs=1"))
+    client, run = only_run(tmp_path)
+    assert {a.path for a in client.list_artifacts(run.info.run_id, "checkpoints")} == \
+        {"checkpoints/best.ckpt", "checkpoints/last.ckpt"}
+
+
 def test_a_crashed_run_is_failed_and_keeps_its_checkpoints(make_cfg, tmp_path):
     cfg = make_cfg(*TINY, "trainer.max_epochs=4", "+callbacks.boom.epoch=1",
                    "+callbacks.boom._target_=tests.helpers.FailAtEpoch")

@@ -105,8 +105,7 @@ class RunRecord:
         if self.logger is None or ckpt is None:
             return
         client = self.logger.experiment
-        best, last = ckpt.best_model_path, ckpt.last_model_path
-        existing = [p for p in dict.fromkeys((best, last)) if p and Path(p).is_file()]
+        best, existing = ckpt.best_model_path, _checkpoint_files(ckpt)
         if best in existing:
             client.set_tag(self.run_id, "best_checkpoint", str(Path(best).resolve()))
         for path in existing:
@@ -184,14 +183,23 @@ class RunRecord:
         try:
             self.log_checkpoints(ckpt)
         except Exception as exc:
-            files = [p for p in dict.fromkeys((ckpt.best_model_path, ckpt.last_model_path))
-                     if p and Path(p).is_file()] if ckpt else []
+            files = _checkpoint_files(ckpt) if ckpt else []
             upload = CheckpointUploadError(
                 f"the checkpoints could not be uploaded to MLflow run {self.run_id} "
                 f"({type(exc).__name__}: {exc}); they are on disk: {', '.join(files)}")
             upload.__cause__ = exc
             return upload
         return None
+
+
+def _checkpoint_files(ckpt: ModelCheckpoint) -> list[str]:
+    """The best and last checkpoint files that exist. The last one is also looked for where the
+    callback writes it: testing on best.ckpt restores the callback's state saved in it, which
+    lacks the last path when the best epoch was the first."""
+    last = ckpt.last_model_path
+    if not last and ckpt.save_last and ckpt.dirpath:
+        last = str(Path(ckpt.dirpath) / f"{ckpt.CHECKPOINT_NAME_LAST}{ckpt.FILE_EXTENSION}")
+    return [p for p in dict.fromkeys((ckpt.best_model_path, last)) if p and Path(p).is_file()]
 
 
 class Heartbeat(Callback):
