@@ -8,12 +8,13 @@ import hydra
 import numpy as np
 import pytest
 import torch
+from omegaconf import open_dict
 
 import tvae
 from tests.conftest import TINY
 from tests.helpers import future_errors, only_run
 from tvae.predictor import predictor_from_module
-from tvae.train import train
+from tvae.train import run_training, train
 
 
 @pytest.mark.parametrize("model", ["tvae", "tvae_ci"])
@@ -53,6 +54,24 @@ def test_a_one_epoch_run_uploads_its_last_checkpoint_too(make_cfg, tmp_path):
     client, run = only_run(tmp_path)
     assert {a.path for a in client.list_artifacts(run.info.run_id, "checkpoints")} == \
         {"checkpoints/best.ckpt", "checkpoints/last.ckpt"}
+
+
+def test_a_fresh_run_in_a_used_folder_sets_the_earlier_checkpoints_aside(make_cfg, tmp_path):
+    """Lightning wrote best-v1.ckpt beside an earlier run's best.ckpt, which stayed the old
+    model under the name every later step reads."""
+    cfg = make_cfg(*TINY, "trainer.max_epochs=1", "logger=none", "test=false")
+    folder = Path(run_training(cfg).best_checkpoint).parent
+    first = torch.load(folder / "best.ckpt", weights_only=True)["state_dict"]
+    with open_dict(cfg):
+        cfg.seed = 1
+    second = run_training(cfg)
+    assert Path(second.best_checkpoint) == folder / "best.ckpt"
+    assert sorted(p.name for p in folder.iterdir()) == ["best.ckpt", "last.ckpt"]
+    aside = folder.with_name("checkpoints.previous-1")
+    kept = torch.load(aside / "best.ckpt", weights_only=True)["state_dict"]
+    assert all(torch.equal(kept[k], first[k]) for k in first)
+    assert not all(torch.equal(torch.load(folder / "best.ckpt", weights_only=True)
+                               ["state_dict"][k], first[k]) for k in first)
 
 
 def test_a_crashed_run_is_failed_and_keeps_its_checkpoints(make_cfg, tmp_path):

@@ -83,6 +83,9 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
         ckpt_cb.dirpath = str(Path(ckpt_path).resolve().parent)
         if isinstance(ckpt_cb, BestAndLastCheckpoint):  # (a moved folder: tvae.checkpointing)
             ckpt_cb.resumed_run = resume.get("mlflow_run_id")
+    if resume is None and ckpt_cb is not None and ckpt_cb.dirpath and \
+            rank_zero_only.rank == 0:
+        _set_aside(Path(ckpt_cb.dirpath))
     logger, continued, origin = _make_logger(cfg, model, datamodule, resume)
     # One MLflow run, kept by global rank 0; under DDP the other processes only train. Each
     # process knows its rank before `fit` from its launcher: Lightning's (one node), torchrun
@@ -278,6 +281,22 @@ def _run_exists(tracking_uri: str, run_id: str) -> bool:
             return False
         raise
     return run.info.lifecycle_stage != "deleted"
+
+
+def _set_aside(folder: Path) -> None:
+    """A fresh run whose checkpoint folder holds an earlier run's checkpoints (a run folder
+    used again, e.g. a fixed hydra.run.dir) moves them to <folder>.previous-<n> first: Lightning
+    would write best-v1.ckpt beside them and leave best.ckpt the old run's, which later steps
+    (fine-tuning from .../best.ckpt, tvae-eval) would then take silently."""
+    if not folder.is_dir() or not any(folder.glob("*.ckpt")):
+        return
+    n = 1
+    while folder.with_name(f"{folder.name}.previous-{n}").exists():
+        n += 1
+    aside = folder.with_name(f"{folder.name}.previous-{n}")
+    folder.rename(aside)
+    log.warning("%s held the checkpoints of an earlier run: moved to %s (resume a run with "
+                "ckpt_path=<its last.ckpt>)", folder, aside)
 
 
 def _resume_checkpoint(ckpt_path: str | None, model: ForecastModule,
