@@ -150,6 +150,24 @@ def test_bad_config_values_fail_early_with_the_name(make_cfg):
         train(make_cfg(*TINY, "seed=abc"))
 
 
+@pytest.mark.parametrize("override, error, match", [
+    ("n_samples=0", ValueError, "n_samples must be >= 2, got 0"),
+    ("plot_flights=abc", TypeError, "plot_flights must be an integer"),
+    ("plot_flights=-1", ValueError, "plot_flights must be >= 0"),
+    ("trainer.check_val_every_n_epoch=3", ValueError, "check_val_every_n_epoch must be 1"),
+    ("calibration.repeats=0", ValueError, "calibration.repeats must be >= 1"),
+    ("anchor.given=[0]", ValueError, "every entry of anchor.given must be >= 1"),
+    ("calibration.n_samples=1", ValueError, "calibration.n_samples must be >= 2"),
+])
+def test_settings_used_after_training_are_checked_before_it(make_cfg, tmp_path, override,
+                                                            error, match):
+    """Each of these trained the whole run first, then failed (or only warned) at its end."""
+    steps = ["anchor.enabled=true", "calibration.enabled=true"]
+    with pytest.raises(error, match=match):
+        train(make_cfg(*TINY, *steps, override))
+    assert not (tmp_path / "run" / "checkpoints").exists()  # nothing trained
+
+
 def test_validation_that_cannot_score_the_future_is_an_error(make_cfg):
     with pytest.raises(ValueError, match="no validation flight has an observation after its "
                                          "first val_given = 400 steps"):

@@ -42,6 +42,7 @@ from tvae.heldout import (
 )
 from tvae.models import ForecastModule
 from tvae.nets.tvae import TVAEConfig
+from tvae.query import check_count
 from tvae.run_summary import log_headline_metrics, log_summary_params
 from tvae.tracking import Heartbeat, RunRecord, prepare_store
 
@@ -130,7 +131,7 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
             test_metrics = trainer.test(model, datamodule=datamodule, ckpt_path=best or None,
                                         verbose=True, weights_only=True)
             metrics.update(_floats(test_metrics[0] if test_metrics else {}))
-            if best and record.logger is not None:
+            if best and record.logger is not None and cfg.get("plot_flights", 1) > 0:
                 _log_prediction_figure(record, best, datamodule, cfg)
         metrics.update(log_headline_metrics(record))  # best/val/*, as in the run
         result = TrainingResult(metrics, record.run_id,
@@ -157,6 +158,22 @@ def check_run_config(cfg: DictConfig) -> None:
                                not (epochs >= 1 or epochs == -1)):
         raise ValueError(f"trainer.max_epochs must be an integer >= 1, or -1 for no limit "
                          f"(then trainer.max_time ends the run), got {epochs!r}")
+    every = (cfg.get("trainer") or {}).get("check_val_every_n_epoch")
+    if every not in (None, 1):  # ReduceLROnPlateau and the best checkpoint read it each epoch
+        raise ValueError(f"trainer.check_val_every_n_epoch must be 1: the learning-rate "
+                         f"schedule and the best checkpoint follow val/loss every epoch, got "
+                         f"{every!r}")
+    for name, least in (("n_given", 1), ("n_samples", 2), ("plot_flights", 0)):
+        if name in cfg:
+            check_count(name, cfg[name], minimum=least)
+    for step in ("anchor", "calibration"):  # run after training: checked before it
+        settings = cfg.get(step) or {}
+        if settings.get("enabled"):
+            for n in settings.get("given") or []:
+                check_count(f"every entry of {step}.given", n, minimum=1)
+            check_count(f"{step}.n_samples", settings.get("n_samples"), minimum=2)
+            if step == "calibration":
+                check_count("calibration.repeats", settings.get("repeats"), minimum=1)
 
 
 def _save_fitted(trainer: L.Trainer, ckpt_cb: ModelCheckpoint) -> None:

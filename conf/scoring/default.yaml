@@ -1,5 +1,6 @@
 # @package _global_
 # How forecasts are scored everywhere: validation (val/err_*), the logged prediction figure and
-# tvae-eval / tvae-compare all give the models this many observations and draw this many samples.
+# tvae-eval / tvae-compare all give the models n_given observations; the figure and evaluation
+# draw n_samples samples (validation's mean errors, every epoch, draw 16: VAL_SAMPLES).
 n_given: 30
 n_samples: 30

@@ -24,6 +24,12 @@ VAL_HORIZONS = (1, 10, 50, 100, 150)
 TEST_GIVEN = (10, 30, 50, 100)
 
 
+# samples of the predicted mean in validation's errors (val/err_*): drawn every epoch, so fewer
+# than evaluation's n_samples (the mean of 16 is off by a quarter of the samples' spread, the same
+# draws every epoch: a fixed seed per batch)
+VAL_SAMPLES = 16
+
+
 class ForecastModule(L.LightningModule):
     """Trains (or fits) one forecaster and scores it on validation and test windows.
 
@@ -137,7 +143,8 @@ class ForecastModule(L.LightningModule):
         self._log_means()
 
     def prediction_errors(
-        self, batch: dict[str, torch.Tensor], n_given: int, seed: int, n_samples: int = 16
+        self, batch: dict[str, torch.Tensor], n_given: int, seed: int,
+        n_samples: int = VAL_SAMPLES,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Euclidean error of the predicted mean (B, T) given the first `n_given` steps, and the
         mask of observed future steps where it counts."""
