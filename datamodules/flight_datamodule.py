@@ -127,6 +127,20 @@ class FlightDataModule(L.LightningDataModule):
         num_workers: int = 0,
     ) -> None:
         super().__init__()
+        for name, value in (("batch_size", batch_size), ("windows_per_epoch", windows_per_epoch),
+                            ("seed", seed), ("num_workers", num_workers)):
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise TypeError(f"data.{name} must be an integer, got {value!r}")
+        for name, value in (("horizon", horizon), ("rate_hz", rate_hz),
+                            ("val_fraction", val_fraction), ("missing_rate", missing_rate),
+                            ("outlier_rate", outlier_rate), ("rotation_deg", rotation_deg)):
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise TypeError(f"data.{name} must be a number, got {value!r}")
+        if isinstance(translation, str) or not isinstance(translation, Sequence) or \
+                not all(isinstance(t, int | float) and not isinstance(t, bool)
+                        for t in translation):
+            raise TypeError(f"data.translation must be a list of numbers (m per axis), got "
+                            f"{translation!r}")
         if not horizon > 0 or not rate_hz > 0:
             raise ValueError(f"horizon and rate_hz must be > 0, got {horizon}, {rate_hz}")
         if batch_size < 1 or windows_per_epoch < batch_size:
@@ -257,6 +271,9 @@ class SimDataModule(FlightDataModule):
         **kwargs,
     ) -> None:
         super().__init__(dim=3, **kwargs)  # the simulator's flights are 3-D
+        if any(isinstance(n, bool) or not isinstance(n, int) for n in (n_train, n_test)):
+            raise TypeError(f"data.n_train and data.n_test must be integers, got {n_train!r}, "
+                            f"{n_test!r}")
         if n_train < 2 or n_test < 1:
             raise ValueError(f"need n_train >= 2 and n_test >= 1, got {n_train}, {n_test}")
         self.simulator = simulator or BallSimulator()

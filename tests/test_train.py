@@ -74,6 +74,13 @@ def test_a_fresh_run_in_a_used_folder_sets_the_earlier_checkpoints_aside(make_cf
                                ["state_dict"][k], first[k]) for k in first)
 
 
+def test_without_the_checkpoint_callback_no_checkpoint_is_written(make_cfg, tmp_path):
+    """callbacks=none is checkpointing off: Lightning wrote its own default one anyway, into
+    the MLflow store's folder, where no run recorded it."""
+    train(make_cfg(*TINY, "callbacks=none", "trainer.max_epochs=1", "test=false"))
+    assert not list(tmp_path.rglob("*.ckpt"))
+
+
 def test_a_crashed_run_is_failed_and_keeps_its_checkpoints(make_cfg, tmp_path):
     cfg = make_cfg(*TINY, "trainer.max_epochs=4", "+callbacks.boom.epoch=1",
                    "+callbacks.boom._target_=tests.helpers.FailAtEpoch")
@@ -96,6 +103,11 @@ def test_resume_continues_the_same_run(make_cfg, tmp_path):
     assert run.info.status == "FINISHED"
     assert len(client.get_metric_history(run.info.run_id, "val/loss")) == 3
     assert torch.load(last, weights_only=True)["epoch"] == 2
+    # fewer epochs than it has: one line naming the setting (was Lightning's traceback)
+    with pytest.raises(ValueError, match=r"has trained 3 epochs, more than "
+                                         r"trainer.max_epochs=2: resume with "
+                                         r"trainer.max_epochs >= 3"):
+        train(make_cfg(*TINY, "trainer.max_epochs=2", f"ckpt_path={last}"))
 
 
 def test_resume_from_a_missing_checkpoint_is_a_clear_error(make_cfg, tmp_path):

@@ -116,6 +116,21 @@ def test_datamodule_rejects_bad_settings():
         SimDataModule(missing_rate=2.0)
 
 
+@pytest.mark.parametrize("kwargs, match", [
+    ({"batch_size": True}, "data.batch_size must be an integer, got True"),
+    ({"batch_size": 1.5}, "data.batch_size must be an integer"),
+    ({"windows_per_epoch": 100.5}, "data.windows_per_epoch must be an integer"),
+    ({"seed": "abc"}, "data.seed must be an integer"),
+    ({"n_train": "abc"}, "data.n_train and data.n_test must be integers"),
+    ({"horizon": "long"}, "data.horizon must be a number"),
+    ({"translation": 0.5}, "data.translation must be a list of numbers"),
+])
+def test_datamodule_settings_of_the_wrong_type_are_named(kwargs, match):
+    """These failed deep inside torch or the DataLoader, after the run had started."""
+    with pytest.raises(TypeError, match=match):
+        SimDataModule(**kwargs)
+
+
 def _cuts(loader) -> list[list[int]]:
     return [batch["cut"].tolist() for batch in loader]
 

@@ -77,7 +77,8 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
     ckpt_cb = next((c for c in callbacks if isinstance(c, ModelCheckpoint)), None)
     ckpt_path = cfg.get("ckpt_path")
     split = datamodule.split()  # recorded data: the flight ids of each split, else None
-    resume = _resume_checkpoint(ckpt_path, model, split)
+    resume = _resume_checkpoint(ckpt_path, model, split,
+                                (cfg.get("trainer") or {}).get("max_epochs"))
     if resume is not None and ckpt_cb is not None:
         # go on in the run's own checkpoint folder: Lightning then restores the best score and
         # path, so best.ckpt stays the best over the whole run
@@ -94,8 +95,10 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
     rank_zero = rank_zero_only.rank == 0
     record = RunRecord(logger if rank_zero else None, continued)
     try:
+        # no checkpoint callback (callbacks=none): no checkpoints, not Lightning's default one
         trainer: L.Trainer = instantiate(cfg, "trainer", callbacks=[*callbacks, Heartbeat(record)],
-                                         logger=logger or False, plugins=[AtomicCheckpointIO()])
+                                         logger=logger or False, plugins=[AtomicCheckpointIO()],
+                                         enable_checkpointing=ckpt_cb is not None)
         record.log_config(cfg)
         record.set_tags({"model": model.model_name, "data": datamodule.name,
                          **({"resumed_from_run": origin} if origin else {}),
@@ -317,7 +320,8 @@ def _set_aside(folder: Path) -> None:
 
 
 def _resume_checkpoint(ckpt_path: str | None, model: ForecastModule,
-                       split: dict[str, Any] | None) -> dict[str, Any] | None:
+                       split: dict[str, Any] | None,
+                       max_epochs: int | None = None) -> dict[str, Any] | None:
     """The checkpoint training resumes from (None: a fresh start), checked to hold the
     configured model, and for recorded data to go on with the flights its run trained on (the
     data's `split`; another one would train on its test flights), before any MLflow run is
@@ -330,6 +334,11 @@ def _resume_checkpoint(ckpt_path: str | None, model: ForecastModule,
         raise ValueError(f"ckpt_path={ckpt_path}: a {model.kind} model is fitted in one go, so "
                          "there is no training to resume; run without ckpt_path")
     ckpt = read_checkpoint(ckpt_path)
+    done, epochs = ckpt.get("epoch"), max_epochs
+    if isinstance(done, int) and isinstance(epochs, int) and epochs != -1 and done >= epochs:
+        raise ValueError(f"ckpt_path={ckpt_path} has trained {done + 1} epochs, more than "
+                         f"trainer.max_epochs={epochs}: resume with trainer.max_epochs >= "
+                         f"{done + 1} (its own, or more to train on)")
     if split is not None:  # (simulated data has no flight ids to compare)
         check_same_split(run_split(ckpt_path), split, f"ckpt_path={ckpt_path}")
     hparams = dict(model.hparams)
