@@ -192,7 +192,8 @@ class FlightDataModule(L.LightningDataModule):
             raise ValueError(
                 f"{self.name}: need at least 2 training flights and 1 test flight, got "
                 f"{len(train_val)} and {len(test)}"
-            )
+                + (f", of which val_fraction={self.val_fraction} takes {n_val} for validation"
+                   if len(train_val) >= 2 and test else ""))
         dims = {f.dim for f in train_val + test}
         if dims != {self.dim}:
             raise ValueError(f"{self.name}: flights have dimensions {sorted(dims)}, expected "

@@ -112,6 +112,9 @@ class OutlierFence:
     def fit(cls, flights: list[Flight], k: float) -> OutlierFence:
         if not k > 0:
             raise ValueError(f"the outlier fence needs k > 0 MADs, got {k}")
+        if not flights:
+            raise ValueError("no training flights to fit the outlier fence on (the data set "
+                             "needs at least 2 training flights and 1 test flight)")
         pos = np.concatenate([f.positions for f in flights])
         pos = pos[np.isfinite(pos).all(axis=1)]
         if not len(pos):

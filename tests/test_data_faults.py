@@ -347,3 +347,11 @@ def test_grouping_is_linear_and_keeps_each_flights_rows_in_file_order(tmp_path):
     names, flights, scattered = _group(tmp_path, table, lines, "trajectory", "t", ["x"])
     assert names == ["b", "a", "c"] and scattered == 2  # 5 blocks of rows for 3 flights
     assert [f[1][:, 0].tolist() for f in flights] == [[1.0, 3.0], [2.0, 5.0], [4.0]]
+
+
+def test_a_recording_of_one_flight_says_it_has_too_few(tmp_path):
+    """It failed with numpy's "need at least one array to concatenate" (the outlier fence
+    fitted on no training flights)."""
+    path = _csv(tmp_path, _rows("a", 40))
+    with pytest.raises(ValueError, match="needs at least 2 training flights and 1 test flight"):
+        _quiet(_dm(path).setup)

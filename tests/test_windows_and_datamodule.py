@@ -114,6 +114,8 @@ def test_datamodule_rejects_bad_settings():
         SimDataModule(batch_size=64, windows_per_epoch=10)
     with pytest.raises(ValueError, match="missing_rate"):
         SimDataModule(missing_rate=2.0)
+    with pytest.raises(ValueError, match="got 40 and 8, of which val_fraction=0.99 takes 40"):
+        SimDataModule(n_train=40, n_test=8, val_fraction=0.99).setup("fit")
 
 
 @pytest.mark.parametrize("kwargs, match", [
