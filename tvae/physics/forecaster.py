@@ -12,7 +12,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from numpy.lib.stride_tricks import sliding_window_view
 from torch import nn
 
 from tvae.forecaster import ForecasterConfig, sampled_steps
@@ -184,14 +183,16 @@ class PhysicsForecaster(nn.Module):
         if the ball came down to it by more than 3 noise stds, and the bounce is seen once
         the ball rose from it by as much: a noisy height above the band while still descending
         is no bounce, and a ball that bounced but is still inside the band is one."""
-        if len(z) < 5:
+        band = self.physics.table_z + BOUNCE_BAND
+        if len(z) < 5 or not z.min() < band:  # (a median is never below the minimum)
             return None
-        smooth = np.median(sliding_window_view(np.r_[z[0], z, z[-1]], 3), axis=1)  # (N,)
-        near = np.flatnonzero(smooth < self.physics.table_z + BOUNCE_BAND)
+        a, b, c = np.r_[z[0], z[:-1]], z, np.r_[z[1:], z[-1]]  # each height and its neighbours
+        smooth = np.maximum(np.minimum(a, b), np.minimum(np.maximum(a, b), c))  # their median
+        near = np.flatnonzero(smooth < band)
         if not len(near):
             return None
         start = int(near[0])
-        above = smooth[start:] >= self.physics.table_z + BOUNCE_BAND
+        above = smooth[start:] >= band
         left = np.flatnonzero(above[:-2] & above[1:-1] & above[2:])
         end = start + int(left[0]) if len(left) else len(z)
         k = start + int(np.argmin(smooth[start:end]))
@@ -199,7 +200,7 @@ class PhysicsForecaster(nn.Module):
         margin = 3 * self.noise_std
         if k < 2 or smooth[:k].max() - smooth[k] <= margin:
             return None
-        return k, k < len(z) - 2 and smooth[k + 1:].max() - smooth[k] > margin
+        return k, bool(k < len(z) - 2 and smooth[k + 1:].max() - smooth[k] > margin)
 
     def sample(self, values: torch.Tensor, mask: torch.Tensor, n_samples: int,
                generator: torch.Generator | None = None,
