@@ -170,6 +170,8 @@ def test_bad_config_values_fail_early_with_the_name(make_cfg):
     ("calibration.repeats=0", ValueError, "calibration.repeats must be >= 1"),
     ("anchor.given=[0]", ValueError, "every entry of anchor.given must be >= 1"),
     ("calibration.n_samples=1", ValueError, "calibration.n_samples must be >= 2"),
+    ("model.optimizer.lr=abc", ValueError, "model.optimizer.lr must be a number > 0"),
+    ("model.optimizer.weight_decay=-1", ValueError, "weight_decay must be a number >= 0"),
 ])
 def test_settings_used_after_training_are_checked_before_it(make_cfg, tmp_path, override,
                                                             error, match):

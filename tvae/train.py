@@ -169,6 +169,13 @@ def check_run_config(cfg: DictConfig) -> None:
     for name, least in (("n_given", 1), ("n_samples", 2), ("plot_flights", 0)):
         if name in cfg:
             check_count(name, cfg[name], minimum=least)
+    optimizer = (cfg.get("model") or {}).get("optimizer") or {}
+    for name in ("lr", "weight_decay"):
+        value = optimizer.get(name)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)
+                                  or not value >= 0 or (name == "lr" and not value > 0)):
+            raise ValueError(f"model.optimizer.{name} must be a number "
+                             f"{'> 0' if name == 'lr' else '>= 0'}, got {value!r}")
     for step in ("anchor", "calibration"):  # run after training: checked before it
         settings = cfg.get(step) or {}
         if settings.get("enabled"):
