@@ -110,8 +110,7 @@ def numbers(name: str, value: Any) -> np.ndarray:
         if isinstance(value, np.ndarray) and value.dtype.kind in "iuf":
             return value.astype(np.float64)
         cells = np.array(value, dtype=object)
-        found = sorted({_KINDS[t] if t in _KINDS else _kind(t)
-                        for t in {type(c) for c in cells.flat}} - {""})
+        found = sorted({_kind(t) for t in {type(c) for c in cells.flat}} - {""})
         if found:
             raise TypeError(f"found {', '.join(found)}")
         return cells.astype(np.float64)
@@ -120,15 +119,14 @@ def numbers(name: str, value: Any) -> np.ndarray:
                          f"{exc}") from None
 
 
-# what each type of cell is, by name ("" for numbers and None)
-_KINDS = {int: "", float: "", type(None): "", bool: "booleans", str: "strings",
-          list: "lists of another length", dict: "objects"}
-
-
 def _kind(cell_type: type) -> str:
-    if issubclass(cell_type, np.bool_ | bool):
+    """What a cell of this type is, by name: "" for a number or None (NaN)."""
+    if issubclass(cell_type, bool | np.bool_):
         return "booleans"
-    return "" if issubclass(cell_type, int | float | np.number) else cell_type.__name__
+    if cell_type is type(None) or issubclass(cell_type, int | float | np.number):
+        return ""
+    return {str: "strings", list: "lists of another length", dict: "objects"}.get(
+        cell_type, cell_type.__name__)
 
 
 def _plain(value: Any) -> Any:

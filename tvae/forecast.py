@@ -7,7 +7,6 @@ reads only the mean pays for nothing else.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -158,13 +157,14 @@ class Forecast:
             order = np.argsort(t, kind="stable")
             t, samples = t[order], samples[:, order]
         if direction is None:
-            with np.errstate(invalid="ignore"), warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: said below
-                first, last = np.nanmean(samples[:, [0, -1], a], axis=0)
-            if not np.isfinite(last - first):
+            ends = samples[:, [0, -1], a].astype(np.float64)  # (S, 2)
+            finite = np.isfinite(ends)
+            count = finite.sum(0)
+            if not count.all():
                 raise ValueError("the direction of travel is unknown: no sample is finite at "
                                  "the first or the last predicted time; give direction=+1 or "
                                  "-1")
+            first, last = np.where(finite, ends, 0.0).sum(0) / count
             direction = 1 if last >= first else -1
         if isinstance(direction, bool) or not isinstance(direction, int | np.integer) or \
                 direction not in (1, -1):

@@ -122,7 +122,9 @@ class RecurrentForecaster(nn.Module):
         x = self._shifted_inputs(values, mask).repeat(n_samples, 1, 1)  # (S·B, T, F)
         shared = 1 if generator is not None else batch
         if generator is None:
-            generator = self._streams.setdefault(x.device, torch_stream(x.device)).get()
+            if x.device not in self._streams:
+                self._streams[x.device] = torch_stream(x.device)
+            generator = self._streams[x.device].get()
         eps = torch.randn((n_samples, shared, T, self.dim), generator=generator,
                           device=x.device).expand(-1, batch, -1, -1).flatten(0, 1)  # (S·B, T, D)
         noise = torch.exp(0.5 * self.log_noise) * eps
