@@ -148,8 +148,9 @@ def test_parameters_given_as_numpy_scalars_are_plain_numbers():
 
 # Computed with the spin-free code before spin and domain randomisation were added: the paper's
 # simulation must stay what it was, bit for bit. STRIDED_SEED_0: the physics baseline's strided
-# integration since its interpolant became quintic Hermite (closer to step by step than the
-# cubic one was; see test_strided_integration_matches_step_by_step).
+# integration since a strided step's contact is the root of its interpolant refined by one
+# Newton step (flight 7 bounces: 7e-13 m from the four secant steps before; see
+# test_strided_integration_matches_step_by_step).
 PAPER_FLIGHTS_SEED_11 = {
     (0, 0): [-0.002107022274588203, 1.3516070036705081, 0.30757123519693186],
     (1, 100): [-0.6693279604962847, 2.1183091138575914, 0.07382310994656772],
@@ -158,7 +159,7 @@ PAPER_FLIGHTS_SEED_11 = {
 }
 STRIDED_SEED_0 = {
     (3, 77): [-1.9334848905293374, 1.0198906289080458, 0.5695006615359722],
-    (7, 200): [-0.8382631600818813, 2.515223221937471, -0.9687144910166676],
+    (7, 200): [-0.8382631600818982, 2.515223221937491, -0.9687144910159656],
 }
 
 
@@ -190,11 +191,14 @@ def test_the_spin_free_simulation_is_unchanged_bit_for_bit():
 # two-term einsum at a bounce), so a digest of the whole output pins every bit of it (a point
 # pin misses most one-ulp changes); the strided one interpolates by BLAS products, whose last
 # bits may differ between CPUs, so points to 1e-12 m. Flight 2's contact lies between its
-# steps 138 and 139: the interpolant before it and the one after it.
+# steps 138 and 139: the interpolant before it and the one after it (re-pinned when the
+# strided contact became the interpolant's root and a Newton step: the flight's height at
+# the contact is now 2e-12 m from the table, where the four secant steps had left 7e-8 m;
+# both points moved by about that, closer to the step-by-step flight).
 PER_FLIGHT_SEED_3_SHA256 = "58ec2c94e69d5ac5de791edc35f24a99b291e1c4b8255144530fc701e707bbdc"
 SPINNING_STRIDED_SEED_3 = {
-    (2, 138): [-2.087491169262175, 2.8797051056257184, 0.004148183761073652],
-    (2, 139): [-2.0929838390858286, 2.891631742162244, 0.015293293247458928],
+    (2, 138): [-2.0874911692654803, 2.8797051056286533, 0.004148257878184101],
+    (2, 139): [-2.092983835957061, 2.891631762629337, 0.015293235491810369],
     (4, 100): [-1.1069181335833718, 1.3520147221239416, 0.5886265308443859],
 }
 

@@ -200,9 +200,6 @@ def _integrate(
     may_bounce = bounces < rows.max_bounces  # (N,) rows with a bounce left
     any_may = bool(may_bounce.any())
     lowest_table = float(rows.table_z.max())  # below it some row may have reached its table
-    # secant steps placing a contact: two suffice step by step (and keep the simulation what
-    # it always was, bit for bit); a strided step needs four for ~1e-6 m
-    refinements = 2 if stride == 1 else 4
     stages = _Stages(n).set_length(h)
     contacts = []  # (node, rows, contact fraction, contact position, v and a before, after)
     for j in range(n_nodes):
@@ -216,8 +213,8 @@ def _integrate(
             if hit.any():
                 idx = np.flatnonzero(hit)
                 new[:, idx], spin_out, contact = _bounce_step(
-                    node[:, idx], new[0, idx, 2], None if spin is None else spin[idx],
-                    _take(h, idx), rows.take(idx), refinements)
+                    node[:, idx], new[:, idx], None if spin is None else spin[idx],
+                    _take(h, idx), rows.take(idx), stride > 1)
                 if spin_out is not None:
                     spin = np.zeros((n, 3)) if spin is None else spin
                     spin[idx] = spin_out
@@ -261,27 +258,46 @@ def _take(values: np.ndarray | float, rows: np.ndarray) -> np.ndarray | float:
 
 
 def _bounce_step(
-    start: np.ndarray, free_z: np.ndarray, spin: np.ndarray | None, h: np.ndarray | float,
-    rows: _Rows, refinements: int,
+    start: np.ndarray, free: np.ndarray, spin: np.ndarray | None, h: np.ndarray | float,
+    rows: _Rows, strided: bool,
 ) -> tuple[np.ndarray, np.ndarray | None, tuple[np.ndarray, ...]]:
     """A step of length h (a float or (R, 1)) in which the ball reaches the table: fly to the
-    contact (found by linear interpolation of z between the step's start and `free_z`, its
-    end height had there been no table, then `refinements` secant steps), bounce, fly the
-    rest of it. start: the step's initial position, velocity and acceleration (3, R, 3).
+    contact, bounce, fly the rest of it. start: the step's initial position, velocity and
+    acceleration (3, R, 3); free: its end position and velocity had there been no table
+    (2, R, 3). The contact's place in the step is the root of the free flight's height: found
+    by two secant steps step by step (the simulation's bits since it was first written), and
+    for a strided step on its quintic Hermite interpolant (`_hermite_root`), then one Newton
+    step on the flight itself, where each secant step would cost an RK4 step.
 
     Returns the end position and velocity (2, R, 3), the spin after the bounce and the
     contact: (fraction of h, position, velocity and acceleration before the bounce, and
     after it)."""
     n = start.shape[1]
     field, stages = _Field(rows, n, rows.lift(spin)), _Stages(n)
-    z0 = start[0, :, 2] - rows.table_z
-    frac = z0 / (z0 - (free_z - rows.table_z))
-    for _ in range(refinements):  # secant steps between the step start and the estimate
-        stages.set_length(frac[:, None] * h)
-        z_f = _rk4(start, field, stages)[0, :, 2] - rows.table_z
-        frac = np.minimum(np.maximum(frac * z0 / np.where(z0 != z_f, z0 - z_f, 1.0), 0.0), 1.0)
+    z0, z1 = start[0, :, 2] - rows.table_z, free[0, :, 2] - rows.table_z
+    if strided:
+        end = np.concatenate((free, field(free[1])[None]))
+        frac = _hermite_root(z0, z1, start, end, np.reshape(h, -1))
+    else:
+        frac = z0 / (z0 - z1)
+        for _ in range(2):  # secant steps between the step start and the estimate
+            stages.set_length(frac[:, None] * h)
+            z_f = _rk4(start, field, stages)[0, :, 2] - rows.table_z
+            frac = np.minimum(np.maximum(frac * z0 / np.where(z0 != z_f, z0 - z_f, 1.0), 0.0),
+                              1.0)
     hc = frac[:, None] * h
     cpos, v_in = _rk4(start, field, stages.set_length(hc))
+    a_in = field(v_in)
+    if strided:  # the interpolant's root is up to ~2e-5 s off the flight's: one Newton step
+        # in time, the contact state moved along its Taylor expansion (~1e-14 m off for that)
+        fall = np.where(v_in[:, 2] < 0, v_in[:, 2], -np.inf)
+        moved = np.minimum(np.maximum(frac + (rows.table_z - cpos[:, 2]) / fall
+                                      / np.reshape(h, -1), 0.0), 1.0)
+        shift = (moved - frac)[:, None] * h  # (R, 1)
+        cpos += (v_in + 0.5 * shift * a_in) * shift
+        v_in += a_in * shift
+        a_in = field(v_in)
+        frac, hc = moved, hc + shift
     cpos[:, 2] = rows.table_z
     after = np.empty_like(start)  # the state just after the bounce: (3, R, 3)
     after[0] = cpos
@@ -289,8 +305,34 @@ def _bounce_step(
     field_out = field if spin_out is None else _Field(rows, n, rows.lift(spin_out))
     field_out(after[1], after[2])
     end = _rk4(after, field_out, stages.set_length(h - hc))
-    contact = (frac, cpos, v_in, field(v_in), after[1], after[2])
+    contact = (frac, cpos, v_in, a_in, after[1], after[2])
     return end, spin_out, contact
+
+
+def _hermite_root(z0: np.ndarray, z1: np.ndarray, start: np.ndarray, end: np.ndarray,
+                  length: np.ndarray) -> np.ndarray:
+    """Where in [0, 1] a step's quintic Hermite interpolant of the height reaches the table,
+    about: heights z0 > 0 ≥ z1 (R,) above it at the step's ends, start and end (3, R, 3) the
+    position, velocity and acceleration there (the end's of a flight through the table),
+    length (R,) the step's seconds. One Newton step from the chord's root: within ~1e-4 of
+    the step, the rest is left to `_bounce_step`'s Newton step on the flight itself."""
+    scales = _end_scales(length)  # (3, R): 1, L, L²
+    e = np.empty((6, len(z0)))  # the weighed end values, as `_quintic_basis` orders them
+    e[0], e[3] = z0, z1
+    np.multiply(start[1:, :, 2], scales[1:], e[1:3])
+    np.multiply(end[1:, :, 2], scales[1:], e[4:])
+    c = _QUINTIC @ e  # (6, R): z(u) = Σ c[k] u^k
+    u = np.minimum(np.maximum(z0 / (z0 - z1), 0.0), 1.0)
+    powers = np.empty((6, len(z0)))  # 1, u, …, u⁵
+    powers[0], powers[1] = 1.0, u
+    np.multiply(u, u, powers[2])
+    np.multiply(powers[2], u, powers[3])
+    np.multiply(powers[2], powers[2], powers[4])
+    np.multiply(powers[4], u, powers[5])
+    z = (c * powers).sum(0)
+    dz = (c[1:] * _DEGREES * powers[:5]).sum(0)
+    # a step only where the height falls (it does at the root of a descending ball)
+    return np.minimum(np.maximum(u - z / np.where(dz < 0, dz, -np.inf), 0.0), 1.0)
 
 
 class _Field:
@@ -386,14 +428,26 @@ def _quintic_basis(u: np.ndarray) -> np.ndarray:
     """Quintic Hermite weights (..., 6) at u ∈ [0, 1] of (p0, L v0, L² a0, p1, L v1, L² a1):
     the states at the ends of an interval of L seconds (position, velocity, acceleration),
     scaled by `_end_scales`. Exact for motions of degree ≤ 5 in time, so the strided
-    integrator's error between its nodes is O(h⁶)."""
-    u2 = u * u
-    u3 = u2 * u
-    u4, u5 = u3 * u, u3 * u2
-    u3_10, u4_15, u5_6, u5_3 = 10 * u3, 15 * u4, 6 * u5, 3 * u5  # shared by two weights
-    return np.stack([1 - u3_10 + u4_15 - u5_6, u - 6 * u3 + 8 * u4 - u5_3,
-                     0.5 * (u2 - 3 * u3 + 3 * u4 - u5), u3_10 - u4_15 + u5_6,
-                     -4 * u3 + 7 * u4 - u5_3, 0.5 * (u3 - 2 * u4 + u5)], axis=-1)
+    integrator's error between its nodes is O(h⁶). Computed as the powers of u times the
+    weights' coefficients (`_QUINTIC`): one product instead of their two dozen terms."""
+    x = np.empty((*u.shape, 6))  # 1, u, …, u⁵
+    x[..., 0], x[..., 1] = 1.0, u
+    np.multiply(u, u, x[..., 2])
+    np.multiply(x[..., 2], u, x[..., 3])
+    np.multiply(x[..., 2], x[..., 2], x[..., 4])
+    np.multiply(x[..., 4], u, x[..., 5])
+    return (x.reshape(-1, 6) @ _QUINTIC).reshape(x.shape)
+
+
+# the quintic Hermite weights' coefficients: row k holds u^k's in the six weights
+_QUINTIC = np.array([[1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                     [0.0, 1.0, 0.0, 0.0, 0.0, 0.0],
+                     [0.0, 0.0, 0.5, 0.0, 0.0, 0.0],
+                     [-10.0, -6.0, -1.5, 10.0, -4.0, 0.5],
+                     [15.0, 8.0, 1.5, -15.0, 7.0, -1.0],
+                     [-6.0, -3.0, -0.5, 6.0, -3.0, 0.5]])
+_QUINTIC.flags.writeable = False
+_DEGREES = np.arange(1.0, 6.0)[:, None]  # (5, 1): d(u^k)/du = k u^(k-1)
 
 
 def _end_scales(length: np.ndarray) -> np.ndarray:
