@@ -212,9 +212,13 @@ def _integrate(
             hit = (new[0, :, 2] < rows.table_z) & (new[1, :, 2] < 0) & may_bounce
             if hit.any():
                 idx = np.flatnonzero(hit)
+                every = len(idx) == n  # then the step's field and scratch serve the bounce too
                 new[:, idx], spin_out, contact = _bounce_step(
                     node[:, idx], new[:, idx], None if spin is None else spin[idx],
-                    _take(h, idx), rows.take(idx), stride > 1)
+                    _take(h, idx), rows.take(idx), stride > 1,
+                    (field, stages) if every else None)
+                if every:
+                    stages.set_length(h)
                 if spin_out is not None:
                     spin = np.zeros((n, 3)) if spin is None else spin
                     spin[idx] = spin_out
@@ -259,7 +263,7 @@ def _take(values: np.ndarray | float, rows: np.ndarray) -> np.ndarray | float:
 
 def _bounce_step(
     start: np.ndarray, free: np.ndarray, spin: np.ndarray | None, h: np.ndarray | float,
-    rows: _Rows, strided: bool,
+    rows: _Rows, strided: bool, scratch: tuple[_Field, _Stages] | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None, tuple[np.ndarray, ...]]:
     """A step of length h (a float or (R, 1)) in which the ball reaches the table: fly to the
     contact, bounce, fly the rest of it. start: the step's initial position, velocity and
@@ -271,9 +275,10 @@ def _bounce_step(
 
     Returns the end position and velocity (2, R, 3), the spin after the bounce and the
     contact: (fraction of h, position, velocity and acceleration before the bounce, and
-    after it)."""
+    after it). `scratch`: the field of these rows and spins and RK4 scratch for them, made
+    here when not given."""
     n = start.shape[1]
-    field, stages = _Field(rows, n, rows.lift(spin)), _Stages(n)
+    field, stages = scratch or (_Field(rows, n, rows.lift(spin)), _Stages(n))
     z0, z1 = start[0, :, 2] - rows.table_z, free[0, :, 2] - rows.table_z
     if strided:
         end = np.concatenate((free, field(free[1])[None]))
@@ -477,9 +482,17 @@ def _hermite_grid(nodes, n_steps, stride, h):
 
 
 @functools.cache
+def _step_points(stride: int) -> np.ndarray:
+    """The grid points' places in a step, (stride,) in [0, 1), read-only."""
+    points = np.arange(stride) / stride
+    points.flags.writeable = False
+    return points
+
+
+@functools.cache
 def _step_basis(stride: int) -> np.ndarray:
     """`_quintic_basis` at the grid points of a step, (stride, 6), read-only."""
-    basis = _quintic_basis(np.arange(stride) / stride)
+    basis = _quintic_basis(_step_points(stride))
     basis.flags.writeable = False
     return basis
 
@@ -488,8 +501,8 @@ def _patch_contact(out, nodes, j, rows, contact, stride, h):
     """Re-interpolate the grid points of step j for `rows` (step length h: a float or
     (R, 1)), on each side of their bounce."""
     frac, cpos, v_in, a_in, v_out, a_out = contact
-    i = np.arange(j * stride, min((j + 1) * stride, out.shape[1]))
-    s = (i - j * stride) / stride  # (n,) position in the step
+    first, stop = j * stride, min((j + 1) * stride, out.shape[1])
+    s = _step_points(stride)[: stop - first]  # (n,) position in the step
     f = frac[:, None]  # (R, 1)
     before = s < f  # (R, n)
     # the weights at each point's place in its part of the step: (R, n, 6)
@@ -509,4 +522,8 @@ def _patch_contact(out, nodes, j, rows, contact, stride, h):
     coef = np.empty((2, r, 6, 3))  # (part, R, 6, 3)
     np.multiply(ends, scale, out=coef.reshape(2, r, 2, 3, 3).transpose(0, 2, 3, 1, 4))
     points = basis @ coef  # (R, n, 6) @ (part, R, 6, 3) → (part, R, n, 3)
-    out[rows[:, None], i] = np.where(before[..., None], points[0], points[1])
+    patch = np.where(before[..., None], points[0], points[1])  # (R, n, 3)
+    if r == len(out):  # every row bounced here (samples of one flight, often)
+        out[:, first:stop] = patch
+    else:
+        out[rows, first:stop] = patch

@@ -1,8 +1,9 @@
 """Estimating the ball model from data: initial states per flight and the physics parameters.
 
-- `polynomial_posterior`, `draw_coefficients`: Bayesian polynomial regression per axis on a
-  flight's observations (Chen et al. 2015, as in the paper's physics baseline) → the local
-  polynomial's posterior and samples of it, hence of (position, velocity).
+- `polynomial_posterior` (`design_posterior`), `draw_coefficients`: Bayesian polynomial
+  regression per axis on a flight's observations (Chen et al. 2015, as in the paper's physics
+  baseline) → the local polynomial's posterior and samples of it, hence of (position,
+  velocity).
 - `fit_ball_physics`: drag coefficient, per-axis bounce factors and table height from a set of
   recorded flights, by least squares on local polynomial fits (no optimiser, numpy only).
   It ignores spin: the Magnus force and the bounce's friction are not fitted (the model it
@@ -29,11 +30,18 @@ def polynomial_posterior(
     y ~ N(poly(t), noise_std²). Returns the mean (k+1, D) (position at t_eval is [0],
     velocity [1]) and the Cholesky factor (k+1, k+1) of the covariance every axis shares.
     """
-    phi = powers(t - t_eval, degree)  # (N, k+1)
-    precision = phi.T @ phi / noise_std**2 + np.eye(degree + 1) / prior_var
+    return design_posterior(powers(t - t_eval, degree), y, prior_var, noise_std)
+
+
+def design_posterior(phi: np.ndarray, y: np.ndarray, prior_var: float,
+                     noise_std: float) -> tuple[np.ndarray, np.ndarray]:
+    """`polynomial_posterior` from its design matrix phi (N, k+1) (`powers`), for callers
+    that reuse it (the forecaster's outlier residuals)."""
+    precision = phi.T @ phi / noise_std**2
+    precision.flat[:: len(precision) + 1] += 1 / prior_var  # + I / prior_var
     cov = np.linalg.inv(precision)
-    mean = cov @ phi.T @ y / noise_std**2  # (k+1, D)
-    return mean, np.linalg.cholesky(0.5 * (cov + cov.T))
+    mean = cov @ (phi.T @ y) / noise_std**2  # (k+1, D)
+    return mean, np.linalg.cholesky(cov)  # (it reads the lower triangle only)
 
 
 def powers(tau: np.ndarray, degree: int) -> np.ndarray:

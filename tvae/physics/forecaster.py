@@ -18,9 +18,9 @@ from tvae.forecaster import ForecasterConfig, sampled_steps
 from tvae.nets.common import gaussian_nll
 from tvae.physics.ball import BallPhysics
 from tvae.physics.fit import (
+    design_posterior,
     draw_coefficients,
     fit_ball_physics,
-    polynomial_posterior,
     powers,
 )
 from tvae.streams import numpy_stream
@@ -119,6 +119,9 @@ class PhysicsForecaster(nn.Module):
         self.stride = config.integration_stride or max(1, round(INTEGRATION_STEP / self.dt))
         self.window, self.state_at = config.window, config.state_at
         self._rng = numpy_stream()  # for unseeded draws (`tvae.streams`)
+        # made once: the predictor reads it on every call (not saved: it is the config's)
+        self.register_buffer("_noise_var", torch.full((3,), self.noise_std**2),
+                             persistent=False)
 
     def fit(self, flights: Sequence[tuple[np.ndarray, np.ndarray]]) -> PhysicsForecaster:
         """A forecaster with drag, bounce factors and table height estimated from `flights`
@@ -132,7 +135,7 @@ class PhysicsForecaster(nn.Module):
 
     @property
     def noise_var(self) -> torch.Tensor:
-        return torch.full((3,), self.noise_std**2)
+        return self._noise_var
 
     def loss_terms(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Predictive NLL of the observed future after each window's cut (diagonal Gaussian of
@@ -228,13 +231,13 @@ class PhysicsForecaster(nn.Module):
     def _posteriors(self, values: torch.Tensor, mask: torch.Tensor) -> _Posteriors:
         """Per trajectory, the polynomial posterior of its fit window (ValueError when it has
         fewer observations than the fit needs)."""
-        vals, msk = values.detach().double().cpu().numpy(), mask.cpu().numpy()
+        vals, msk = values.detach().cpu().numpy().astype(np.float64), mask.cpu().numpy()
         batch, T = msk.shape
-        grid_t = np.arange(T) * self.dt
         starts = np.empty(batch, dtype=np.int64)
         bounced = np.zeros(batch, dtype=np.int64)
-        means, chols = [], []
-        gate = max(OUTLIER_GATE, 10 * self.noise_std)
+        means = np.empty((batch, self.degree + 1, 3))
+        chols = np.empty((batch, self.degree + 1, self.degree + 1))
+        gate2 = max(OUTLIER_GATE, 10 * self.noise_std) ** 2
         for b in range(batch):
             idx = np.flatnonzero(msk[b])
             if len(idx) < self.min_observations:
@@ -245,17 +248,16 @@ class PhysicsForecaster(nn.Module):
             idx, bounced[b] = self.fit_window(idx, vals[b, idx, 2])
             for _ in range(len(idx) // 4 + 1):  # outliers out, the farthest first
                 starts[b] = idx[len(idx) // 2] if self.state_at == "middle" else idx[0]
-                mean, chol = polynomial_posterior(grid_t[idx], vals[b, idx], grid_t[starts[b]],
-                                                  self.degree, self.prior_var, self.noise_std)
-                fitted = powers(grid_t[idx] - grid_t[starts[b]], self.degree) @ mean
-                miss = np.linalg.norm(vals[b, idx] - fitted, axis=1)
-                worst = int(np.argmax(miss))
-                if miss[worst] <= gate or len(idx) <= self.min_observations:
+                phi = powers((idx - starts[b]) * self.dt, self.degree)  # (N, k+1)
+                y = vals[b, idx]
+                means[b], chols[b] = design_posterior(phi, y, self.prior_var, self.noise_std)
+                miss = y - phi @ means[b]
+                miss2 = np.einsum("nd,nd->n", miss, miss)  # squared distances
+                worst = int(np.argmax(miss2))
+                if miss2[worst] <= gate2 or len(idx) <= self.min_observations:
                     break
                 idx = np.delete(idx, worst)
-            means.append(mean)
-            chols.append(chol)
-        return _Posteriors(np.array(means), np.array(chols), starts, bounced, T)
+        return _Posteriors(means, chols, starts, bounced, T)
 
     def _fly(self, coef: np.ndarray, fit: _Posteriors, n_steps: int | None = None,
              dtype: type[np.floating] = np.float64) -> np.ndarray:
