@@ -243,12 +243,13 @@ def _bounce_counts(bounced: ArrayLike | None, batch: tuple[int, ...]) -> np.ndar
     if bounced is None:
         return counts.reshape(-1)
     bounced = np.asarray(bounced)
-    fits = bounced.dtype.kind in "biu"
+    shape = bounced.shape
+    # broadcastable to the batch shape itself (np.broadcast_to's rule, without its ~10 µs)
+    fits = bounced.dtype.kind in "biu" and len(shape) <= len(batch) and all(
+        n in (1, m) for n, m in zip(shape[::-1], batch[len(batch) - len(shape):][::-1],
+                                    strict=True))
     if fits:
-        try:
-            counts[...] = np.broadcast_to(bounced, batch)
-        except ValueError:
-            fits = False
+        counts[...] = bounced
     if not fits or (counts < 0).any():  # negative, or a uint64 past int64 wrapped around
         raise ValueError(f"bounced must be counts >= 0 (integers) broadcastable to the batch "
                          f"shape {batch}, got {bounced.dtype} of shape {bounced.shape}")
@@ -281,8 +282,7 @@ def _bounce_step(
     field, stages = scratch or (_Field(rows, n, rows.lift(spin)), _Stages(n))
     z0, z1 = start[0, :, 2] - rows.table_z, free[0, :, 2] - rows.table_z
     if strided:
-        end = np.concatenate((free, field(free[1])[None]))
-        frac = _hermite_root(z0, z1, start, end, np.reshape(h, -1))
+        frac = _hermite_root(z0, z1, start, free[1], field(free[1]), np.reshape(h, -1))
     else:
         frac = z0 / (z0 - z1)
         for _ in range(2):  # secant steps between the step start and the estimate
@@ -314,18 +314,20 @@ def _bounce_step(
     return end, spin_out, contact
 
 
-def _hermite_root(z0: np.ndarray, z1: np.ndarray, start: np.ndarray, end: np.ndarray,
-                  length: np.ndarray) -> np.ndarray:
+def _hermite_root(z0: np.ndarray, z1: np.ndarray, start: np.ndarray, v1: np.ndarray,
+                  a1: np.ndarray, length: np.ndarray) -> np.ndarray:
     """Where in [0, 1] a step's quintic Hermite interpolant of the height reaches the table,
-    about: heights z0 > 0 ≥ z1 (R,) above it at the step's ends, start and end (3, R, 3) the
-    position, velocity and acceleration there (the end's of a flight through the table),
-    length (R,) the step's seconds. One Newton step from the chord's root: within ~1e-4 of
-    the step, the rest is left to `_bounce_step`'s Newton step on the flight itself."""
+    about: heights z0 > 0 ≥ z1 (R,) above it at the step's ends, start (3, R, 3) the
+    position, velocity and acceleration at the start, v1 and a1 (R, 3) the velocity and
+    acceleration at the end (of a flight through the table), length (R,) the step's
+    seconds. One Newton step from the chord's root: within ~1e-4 of the step, the rest is left
+    to `_bounce_step`'s Newton step on the flight itself."""
     scales = _end_scales(length)  # (3, R): 1, L, L²
     e = np.empty((6, len(z0)))  # the weighed end values, as `_quintic_basis` orders them
     e[0], e[3] = z0, z1
     np.multiply(start[1:, :, 2], scales[1:], e[1:3])
-    np.multiply(end[1:, :, 2], scales[1:], e[4:])
+    np.multiply(v1[:, 2], length, e[4])
+    np.multiply(a1[:, 2], scales[2], e[5])
     c = _QUINTIC @ e  # (6, R): z(u) = Σ c[k] u^k
     u = np.minimum(np.maximum(z0 / (z0 - z1), 0.0), 1.0)
     powers = np.empty((6, len(z0)))  # 1, u, …, u⁵
