@@ -37,6 +37,27 @@ def test_bounce_reverses_vz_and_scales_by_the_bounce_factors():
     assert traj[:200, 2].min() >= 0.5 - 1e-6  # above the table until it comes down again
 
 
+def test_a_drag_free_bounce_is_exact_at_every_stride():
+    # without drag a flight is a parabola on each side of its bounce, which RK4 steps and the
+    # quintic Hermite interpolant reproduce exactly: so must the strided contact and the grid
+    # points around it (four secant steps had left up to 4e-5 m at stride 14)
+    g, factors, table = 9.8, np.array([0.8, 0.7, 0.6]), 0.1
+    phys = BallPhysics(drag=0.0, bounce=tuple(factors), table_z=table, max_bounces=1)
+    rng = np.random.default_rng(0)
+    pos = np.column_stack([np.zeros((40, 2)), rng.uniform(0.2, 0.6, 40)])
+    vel = rng.uniform([-1, 2, -1], [1, 5, 3], (40, 3))
+    t = (np.arange(216) / 180)[None, :, None]  # (1, T, 1)
+    acc = np.array([0.0, 0.0, -g])
+    t_c = ((vel[:, 2] + np.sqrt(vel[:, 2] ** 2 + 2 * g * (pos[:, 2] - table))) / g)[:, None, None]
+    pos_c = pos[:, None] + vel[:, None] * t_c + 0.5 * acc * t_c**2
+    vel_out = (vel[:, None] + acc * t_c) * np.array([1, 1, -1]) * factors
+    exact = np.where(t < t_c, pos[:, None] + vel[:, None] * t + 0.5 * acc * t**2,
+                     pos_c + vel_out * (t - t_c) + 0.5 * acc * (t - t_c) ** 2)
+    for stride in (3, 5, 8, 14):
+        np.testing.assert_allclose(phys.integrate(pos, vel, 216, 1 / 180, stride), exact,
+                                   rtol=0, atol=1e-9)
+
+
 def test_max_bounces_lets_the_ball_through_afterwards():
     phys = BallPhysics(drag=0.0, table_z=0.0, max_bounces=1)
     traj = phys.integrate(np.array([0.0, 0.0, 0.05]), np.zeros(3), 600, 1e-3)
@@ -159,7 +180,7 @@ PAPER_FLIGHTS_SEED_11 = {
 }
 STRIDED_SEED_0 = {
     (3, 77): [-1.9334848905293374, 1.0198906289080458, 0.5695006615359722],
-    (7, 200): [-0.8382631600818982, 2.515223221937491, -0.9687144910159656],
+    (7, 200): [-0.8382631600818974, 2.51522322193749, -0.9687144910159987],
 }
 
 
@@ -197,8 +218,8 @@ def test_the_spin_free_simulation_is_unchanged_bit_for_bit():
 # both points moved by about that, closer to the step-by-step flight).
 PER_FLIGHT_SEED_3_SHA256 = "58ec2c94e69d5ac5de791edc35f24a99b291e1c4b8255144530fc701e707bbdc"
 SPINNING_STRIDED_SEED_3 = {
-    (2, 138): [-2.0874911692654803, 2.8797051056286533, 0.004148257878184101],
-    (2, 139): [-2.092983835957061, 2.891631762629337, 0.015293235491810369],
+    (2, 138): [-2.0874911692654803, 2.879705105628654, 0.004148257877345613],
+    (2, 139): [-2.0929838359570963, 2.8916317626291046, 0.015293235492463874],
     (4, 100): [-1.1069181335833718, 1.3520147221239416, 0.5886265308443859],
 }
 

@@ -271,8 +271,8 @@ def _bounce_step(
     acceleration (3, R, 3); free: its end position and velocity had there been no table
     (2, R, 3). The contact's place in the step is the root of the free flight's height: found
     by two secant steps step by step (the simulation's bits since it was first written), and
-    for a strided step on its quintic Hermite interpolant (`_hermite_root`), then one Newton
-    step on the flight itself, where each secant step would cost an RK4 step.
+    for a strided step on its quintic Hermite interpolant (`_hermite_root`), then on the
+    flight's Taylor expansion about that root, where each secant step would cost an RK4 step.
 
     Returns the end position and velocity (2, R, 3), the spin after the bounce and the
     contact: (fraction of h, position, velocity and acceleration before the bounce, and
@@ -293,11 +293,14 @@ def _bounce_step(
     hc = frac[:, None] * h
     cpos, v_in = _rk4(start, field, stages.set_length(hc))
     a_in = field(v_in)
-    if strided:  # the interpolant's root is up to ~2e-5 s off the flight's: one Newton step
-        # in time, the contact state moved along its Taylor expansion (~1e-14 m off for that)
-        fall = np.where(v_in[:, 2] < 0, v_in[:, 2], -np.inf)
-        moved = np.minimum(np.maximum(frac + (rows.table_z - cpos[:, 2]) / fall
-                                      / np.reshape(h, -1), 0.0), 1.0)
+    if strided:  # the interpolant's root is up to ~1e-4 s off the flight's: move to the root
+        # of the flight's quadratic Taylor expansion about it (two fixed-point steps, ~1e-13 s
+        # off for such a shift) and the contact state along that expansion
+        fall = np.where(v_in[:, 2] < 0, v_in[:, 2], -np.inf)  # no move where not falling
+        drop = rows.table_z - cpos[:, 2]  # (R,) height to the table
+        shift = drop / fall
+        shift = (drop - 0.5 * a_in[:, 2] * shift * shift) / fall
+        moved = np.minimum(np.maximum(frac + shift / np.reshape(h, -1), 0.0), 1.0)
         shift = (moved - frac)[:, None] * h  # (R, 1)
         cpos += (v_in + 0.5 * shift * a_in) * shift
         v_in += a_in * shift
@@ -321,7 +324,7 @@ def _hermite_root(z0: np.ndarray, z1: np.ndarray, start: np.ndarray, v1: np.ndar
     position, velocity and acceleration at the start, v1 and a1 (R, 3) the velocity and
     acceleration at the end (of a flight through the table), length (R,) the step's
     seconds. One Newton step from the chord's root: within ~1e-4 of the step, the rest is left
-    to `_bounce_step`'s Newton step on the flight itself."""
+    to `_bounce_step`'s step on the flight itself."""
     scales = _end_scales(length)  # (3, R): 1, L, L²
     e = np.empty((6, len(z0)))  # the weighed end values, as `_quintic_basis` orders them
     e[0], e[3] = z0, z1
