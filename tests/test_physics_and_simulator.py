@@ -37,10 +37,11 @@ def test_bounce_reverses_vz_and_scales_by_the_bounce_factors():
     assert traj[:200, 2].min() >= 0.5 - 1e-6  # above the table until it comes down again
 
 
-def test_a_drag_free_bounce_is_exact_at_every_stride():
+def test_a_drag_free_bounce_is_exact_in_strided_steps():
     # without drag a flight is a parabola on each side of its bounce, which RK4 steps and the
     # quintic Hermite interpolant reproduce exactly: so must the strided contact and the grid
-    # points around it (four secant steps had left up to 4e-5 m at stride 14)
+    # points around it (four secant steps had left up to 4e-5 m at stride 14; step by step the
+    # simulator keeps its two secant steps, ~3e-8 m here)
     g, factors, table = 9.8, np.array([0.8, 0.7, 0.6]), 0.1
     phys = BallPhysics(drag=0.0, bounce=tuple(factors), table_z=table, max_bounces=1)
     rng = np.random.default_rng(0)
