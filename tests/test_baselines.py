@@ -139,6 +139,23 @@ def test_physics_predictor_needs_enough_observations():
     assert fc.mean.shape == (10, 3)
 
 
+def test_the_physics_model_takes_low_precision_inputs_and_keeps_a_cpu_noise():
+    # bf16-true training hands it bfloat16 windows; its numpy fit reads them as float64
+    f = PhysicsForecaster(PhysicsConfig(n_steps=60, dim=3, dt=0.01, loc=(0, 0, 0),
+                                        scale=(1, 1, 1)))
+    t = torch.arange(60) * 0.01
+    values = torch.stack([t, 2 * t, 0.3 + 2 * t - 4.9 * t * t], -1)[None]
+    mask = torch.zeros(1, 60, dtype=torch.bool)
+    mask[:, :40] = True
+    gen = torch.Generator().manual_seed(0)
+    low = f.sample(values.bfloat16(), mask, 4, gen)
+    full = f.sample(values.bfloat16().float(), mask, 4, gen.manual_seed(0))
+    assert low.shape == (4, 1, 60, 3)
+    torch.testing.assert_close(low, full, rtol=0, atol=0)  # the same float64 fit
+    for moved in (f.double(), f.to(torch.bfloat16)):  # it computes in numpy: noise stays
+        assert moved.noise_var.dtype == torch.float32 and moved.noise_var.device.type == "cpu"
+
+
 PAPER_VARIANT = {"window": "first", "state_at": "start"}
 
 

@@ -141,6 +141,23 @@ def test_strided_integration_matches_step_by_step():
             phys.integrate(pos, vel, steps, 0.01)
 
 
+def test_a_strided_step_rising_at_its_start_bounces_where_the_ball_comes_down():
+    # a low hop (after a bounce, max_bounces >= 2) or a ball starting low climbs, turns and
+    # comes down to the table inside one 0.08 s step: the chord's root lies on the climb, so
+    # the contact is searched from the step's end (it had been placed on the climb, 0.3 m off)
+    phys = BallPhysics(drag=0.15)
+    pos, vel = np.array([[0, 0, 0.001], [0.2, 0, 0.01]]), np.array([[1.0, 0, 0.3], [0, 2, 0.2]])
+    ref = phys.integrate(pos, vel, 60, 1 / 180)
+    np.testing.assert_allclose(phys.integrate(pos, vel, 60, 1 / 180, 14), ref, atol=5e-5)
+    rng = np.random.default_rng(0)  # flights of three bounces, some hops of a step or less
+    pos = np.column_stack([rng.normal(0, 0.3, (200, 2)), rng.uniform(0.05, 0.4, 200)])
+    vel = rng.normal([0, 3, -1], [1, 1, 1.5], (200, 3))
+    phys = BallPhysics(drag=0.15, bounce=(0.85, 0.9, 0.6), max_bounces=3)
+    ref = phys.integrate(pos, vel, 216, 1 / 180)
+    err = np.abs(phys.integrate(pos, vel, 216, 1 / 180, 14) - ref).max(axis=(1, 2))
+    assert np.median(err) < 5e-5 and err.max() < 1e-3  # 3e-4 and 0.54 m before
+
+
 def test_bounces_before_the_start_count_against_max_bounces():
     phys = BallPhysics(max_bounces=1)
     pos, vel = np.array([[0.0, 0.0, 0.3]] * 2), np.array([[0.0, 2.0, 0.0]] * 2)
@@ -181,7 +198,7 @@ PAPER_FLIGHTS_SEED_11 = {
 }
 STRIDED_SEED_0 = {
     (3, 77): [-1.9334848905293374, 1.0198906289080458, 0.5695006615359722],
-    (7, 200): [-0.8382631600818974, 2.51522322193749, -0.9687144910159987],
+    (7, 200): [-0.8382631600818974, 2.5152232219374895, -0.9687144910160022],
 }
 
 
@@ -215,12 +232,12 @@ def test_the_spin_free_simulation_is_unchanged_bit_for_bit():
 # bits may differ between CPUs, so points to 1e-12 m. Flight 2's contact lies between its
 # steps 138 and 139: the interpolant before it and the one after it (re-pinned when the
 # strided contact became the interpolant's root and a Newton step: the flight's height at
-# the contact is now 2e-12 m from the table, where the four secant steps had left 7e-8 m;
+# the contact is now 1e-13 m from the table, where the four secant steps had left 7e-8 m;
 # both points moved by about that, closer to the step-by-step flight).
 PER_FLIGHT_SEED_3_SHA256 = "58ec2c94e69d5ac5de791edc35f24a99b291e1c4b8255144530fc701e707bbdc"
 SPINNING_STRIDED_SEED_3 = {
-    (2, 138): [-2.0874911692654803, 2.879705105628654, 0.004148257877345613],
-    (2, 139): [-2.0929838359570963, 2.8916317626291046, 0.015293235492463874],
+    (2, 138): [-2.0874911692621767, 2.87970510562572, 0.004148257879900348],
+    (2, 139): [-2.0929838359537043, 2.8916317626268966, 0.015293235490525577],
     (4, 100): [-1.1069181335833718, 1.3520147221239416, 0.5886265308443859],
 }
 

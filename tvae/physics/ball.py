@@ -319,12 +319,14 @@ def _bounce_step(
 
 def _hermite_root(z0: np.ndarray, z1: np.ndarray, start: np.ndarray, v1: np.ndarray,
                   a1: np.ndarray, length: np.ndarray) -> np.ndarray:
-    """Where in [0, 1] a step's quintic Hermite interpolant of the height reaches the table,
-    about: heights z0 > 0 ≥ z1 (R,) above it at the step's ends, start (3, R, 3) the
+    """Where in [0, 1] a step's quintic Hermite interpolant of the height comes down to the
+    table, about: heights z0 and z1 < 0 (R,) above it at the step's ends, start (3, R, 3) the
     position, velocity and acceleration at the start, v1 and a1 (R, 3) the velocity and
-    acceleration at the end (of a flight through the table), length (R,) the step's
-    seconds. One Newton step from the chord's root: within ~1e-4 of the step, the rest is left
-    to `_bounce_step`'s step on the flight itself."""
+    acceleration at the end (of a flight through the table, falling there), length (R,) the
+    step's seconds. Newton steps from the chord's root, or from the step's end where the
+    height rises at the chord's root (a ball still climbing there comes down later in the
+    step): within ~1e-4 of the step, the rest is left to `_bounce_step`'s step on the flight
+    itself."""
     scales = _end_scales(length)  # (3, R): 1, L, L²
     e = np.empty((6, len(z0)))  # the weighed end values, as `_quintic_basis` orders them
     e[0], e[3] = z0, z1
@@ -332,17 +334,21 @@ def _hermite_root(z0: np.ndarray, z1: np.ndarray, start: np.ndarray, v1: np.ndar
     np.multiply(v1[:, 2], length, e[4])
     np.multiply(a1[:, 2], scales[2], e[5])
     c = _QUINTIC @ e  # (6, R): z(u) = Σ c[k] u^k
+    slopes = c[1:] * _DEGREES  # (5, R): dz/du = Σ slopes[k] u^k
     u = np.minimum(np.maximum(z0 / (z0 - z1), 0.0), 1.0)
     powers = np.empty((6, len(z0)))  # 1, u, …, u⁵
-    powers[0], powers[1] = 1.0, u
-    np.multiply(u, u, powers[2])
-    np.multiply(powers[2], u, powers[3])
-    np.multiply(powers[2], powers[2], powers[4])
-    np.multiply(powers[4], u, powers[5])
-    z = (c * powers).sum(0)
-    dz = (c[1:] * _DEGREES * powers[:5]).sum(0)
-    # a step only where the height falls (it does at the root of a descending ball)
-    return np.minimum(np.maximum(u - z / np.where(dz < 0, dz, -np.inf), 0.0), 1.0)
+    powers[0] = 1.0
+    for _ in range(2):
+        powers[1] = u
+        np.multiply(u, u, powers[2])
+        np.multiply(powers[2], u, powers[3])
+        np.multiply(powers[2], powers[2], powers[4])
+        np.multiply(powers[4], u, powers[5])
+        z = (c * powers).sum(0)
+        dz = (slopes * powers[:5]).sum(0)
+        u = np.minimum(np.maximum(np.where(dz < 0, u - z / np.where(dz < 0, dz, -1.0), 1.0),
+                                  0.0), 1.0)
+    return u
 
 
 class _Field:

@@ -119,9 +119,9 @@ class PhysicsForecaster(nn.Module):
         self.stride = config.integration_stride or max(1, round(INTEGRATION_STEP / self.dt))
         self.window, self.state_at = config.window, config.state_at
         self._rng = numpy_stream()  # for unseeded draws (`tvae.streams`)
-        # made once: the predictor reads it on every call (not saved: it is the config's)
-        self.register_buffer("_noise_var", torch.full((3,), self.noise_std**2),
-                             persistent=False)
+        # made once: the predictor reads it on every call; not a buffer, so that it stays a
+        # CPU float32 tensor (the model computes on the CPU in numpy whatever it is moved to)
+        self._noise_var = torch.full((3,), self.noise_std**2)
 
     def fit(self, flights: Sequence[tuple[np.ndarray, np.ndarray]]) -> PhysicsForecaster:
         """A forecaster with drag, bounce factors and table height estimated from `flights`
@@ -231,7 +231,7 @@ class PhysicsForecaster(nn.Module):
     def _posteriors(self, values: torch.Tensor, mask: torch.Tensor) -> _Posteriors:
         """Per trajectory, the polynomial posterior of its fit window (ValueError when it has
         fewer observations than the fit needs)."""
-        vals, msk = values.detach().cpu().numpy().astype(np.float64), mask.cpu().numpy()
+        vals, msk = values.detach().double().cpu().numpy(), mask.cpu().numpy()
         batch, T = msk.shape
         starts = np.empty(batch, dtype=np.int64)
         bounced = np.zeros(batch, dtype=np.int64)
