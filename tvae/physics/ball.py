@@ -320,13 +320,13 @@ def _bounce_step(
 def _hermite_root(z0: np.ndarray, z1: np.ndarray, start: np.ndarray, v1: np.ndarray,
                   a1: np.ndarray, length: np.ndarray) -> np.ndarray:
     """Where in [0, 1] a step's quintic Hermite interpolant of the height comes down to the
-    table, about: heights z0 and z1 < 0 (R,) above it at the step's ends, start (3, R, 3) the
-    position, velocity and acceleration at the start, v1 and a1 (R, 3) the velocity and
-    acceleration at the end (of a flight through the table, falling there), length (R,) the
-    step's seconds. Newton steps from the chord's root, or from the step's end where the
-    height rises at the chord's root (a ball still climbing there comes down later in the
-    step): within ~1e-4 of the step, the rest is left to `_bounce_step`'s step on the flight
-    itself."""
+    table, about: heights z0 and z1 (R,) above it at the step's start and end (z1 < 0: the
+    flight through the table, falling there), start (3, R, 3) the position, velocity and
+    acceleration at the start, v1 and a1 (R, 3) the velocity and acceleration at the end,
+    length (R,) the step's seconds. Newton steps from the chord's root, or from the step's
+    end where the height rises at the chord's root (a ball still climbing there comes down
+    later in the step): within ~1e-4 of the step, the rest is left to `_bounce_step`'s step
+    on the flight itself."""
     scales = _end_scales(length)  # (3, R): 1, L, L²
     e = np.empty((6, len(z0)))  # the weighed end values, as `_quintic_basis` orders them
     e[0], e[3] = z0, z1
