@@ -1,5 +1,6 @@
 """The two baselines: recursive LSTM and physics, behind the same predictor contract."""
 
+import copy
 import math
 import subprocess
 import sys
@@ -139,7 +140,7 @@ def test_physics_predictor_needs_enough_observations():
     assert fc.mean.shape == (10, 3)
 
 
-def test_the_physics_model_takes_low_precision_inputs_and_keeps_a_cpu_noise():
+def test_the_physics_model_takes_low_precision_inputs_and_keeps_a_float32_noise():
     # bf16-true training hands it bfloat16 windows; its numpy fit reads them as float64
     f = PhysicsForecaster(PhysicsConfig(n_steps=60, dim=3, dt=0.01, loc=(0, 0, 0),
                                         scale=(1, 1, 1)))
@@ -152,7 +153,8 @@ def test_the_physics_model_takes_low_precision_inputs_and_keeps_a_cpu_noise():
     full = f.sample(values.bfloat16().float(), mask, 4, gen.manual_seed(0))
     assert low.shape == (4, 1, 60, 3)
     torch.testing.assert_close(low, full, rtol=0, atol=0)  # the same float64 fit
-    for moved in (f.double(), f.to(torch.bfloat16)):  # it computes in numpy: noise stays
+    for cast in (torch.float64, torch.bfloat16):  # it computes in numpy: its noise stays
+        moved = copy.deepcopy(f).to(cast)
         assert moved.noise_var.dtype == torch.float32 and moved.noise_var.device.type == "cpu"
 
 

@@ -40,8 +40,8 @@ def test_bounce_reverses_vz_and_scales_by_the_bounce_factors():
 def test_a_drag_free_bounce_is_exact_in_strided_steps():
     # without drag a flight is a parabola on each side of its bounce, which RK4 steps and the
     # quintic Hermite interpolant reproduce exactly: so must the strided contact and the grid
-    # points around it (four secant steps had left up to 4e-5 m at stride 14; step by step the
-    # simulator keeps its two secant steps, ~3e-8 m here)
+    # points around it (four secant steps had left up to 3.5e-4 m at stride 14; step by step
+    # the simulator keeps its two secant steps, ~6e-8 m here)
     g, factors, table = 9.8, np.array([0.8, 0.7, 0.6]), 0.1
     phys = BallPhysics(drag=0.0, bounce=tuple(factors), table_z=table, max_bounces=1)
     rng = np.random.default_rng(0)
@@ -187,9 +187,9 @@ def test_parameters_given_as_numpy_scalars_are_plain_numbers():
 
 # Computed with the spin-free code before spin and domain randomisation were added: the paper's
 # simulation must stay what it was, bit for bit. STRIDED_SEED_0: the physics baseline's strided
-# integration since a strided step's contact is the root of its interpolant refined by one
-# Newton step (flight 7 bounces: 7e-13 m from the four secant steps before; see
-# test_strided_integration_matches_step_by_step).
+# integration since a strided step's contact is the root of its interpolant refined on the
+# flight's Taylor expansion (`_bounce_step`; flight 7 bounces: 7e-13 m from the four secant
+# steps before; see test_strided_integration_matches_step_by_step).
 PAPER_FLIGHTS_SEED_11 = {
     (0, 0): [-0.002107022274588203, 1.3516070036705081, 0.30757123519693186],
     (1, 100): [-0.6693279604962847, 2.1183091138575914, 0.07382310994656772],
@@ -231,9 +231,10 @@ def test_the_spin_free_simulation_is_unchanged_bit_for_bit():
 # pin misses most one-ulp changes); the strided one interpolates by BLAS products, whose last
 # bits may differ between CPUs, so points to 1e-12 m. Flight 2's contact lies between its
 # steps 138 and 139: the interpolant before it and the one after it (re-pinned when the
-# strided contact became the interpolant's root and a Newton step: the flight's height at
-# the contact is now 1e-13 m from the table, where the four secant steps had left 7e-8 m;
-# both points moved by about that, closer to the step-by-step flight).
+# strided contact became the interpolant's root refined on the flight's Taylor expansion:
+# the flight's height at the contact is now 1e-13 m from the table, where the four secant
+# steps had left 7e-8 m; both points moved by about that, closer to the step-by-step
+# flight).
 PER_FLIGHT_SEED_3_SHA256 = "58ec2c94e69d5ac5de791edc35f24a99b291e1c4b8255144530fc701e707bbdc"
 SPINNING_STRIDED_SEED_3 = {
     (2, 138): [-2.0874911692621767, 2.87970510562572, 0.004148257879900348],

@@ -325,8 +325,8 @@ def _hermite_root(z0: np.ndarray, z1: np.ndarray, start: np.ndarray, v1: np.ndar
     acceleration at the start, v1 and a1 (R, 3) the velocity and acceleration at the end,
     length (R,) the step's seconds. Newton steps from the chord's root, or from the step's
     end where the height rises at the chord's root (a ball still climbing there comes down
-    later in the step): within ~1e-4 of the step, the rest is left to `_bounce_step`'s step
-    on the flight itself."""
+    later in the step): typically within ~1e-6 of the step (~1e-3 on the worst hops seen),
+    the rest is left to `_bounce_step`'s step on the flight itself."""
     scales = _end_scales(length)  # (3, R): 1, L, L²
     e = np.empty((6, len(z0)))  # the weighed end values, as `_quintic_basis` orders them
     e[0], e[3] = z0, z1
