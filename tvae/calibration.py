@@ -201,10 +201,10 @@ def set_temperature(config: dict[str, Any], state: dict[str, Any], flights: Flig
                     n_samples: int = 30, seed: int = 0, repeats: int = 8) -> Calibration:
     """No fit: τ set by hand, with the validation coverage before and after, measured as
     `fit_temperature` does."""
-    check_temperature(temperature)
+    temperature = check_temperature(temperature)
     cover = _Coverage(config, state, flights, given, n_samples, seed, repeats)
     tau0 = float(config[KEY])
-    return Calibration(float(temperature), tau0, cover(tau0), cover(float(temperature)),
+    return Calibration(temperature, tau0, cover(tau0), cover(temperature),
                        cover.given, cover.n_flights, cover.n_points)
 
 

@@ -212,13 +212,9 @@ def _integrate(
             hit = (new[0, :, 2] < rows.table_z) & (new[1, :, 2] < 0) & may_bounce
             if hit.any():
                 idx = np.flatnonzero(hit)
-                every = len(idx) == n  # then the step's field and scratch serve the bounce too
                 new[:, idx], spin_out, contact = _bounce_step(
                     node[:, idx], new[:, idx], None if spin is None else spin[idx],
-                    _take(h, idx), rows.take(idx), stride > 1,
-                    (field, stages) if every else None)
-                if every:
-                    stages.set_length(h)
+                    _take(h, idx), rows.take(idx), stride > 1)
                 if spin_out is not None:
                     spin = np.zeros((n, 3)) if spin is None else spin
                     spin[idx] = spin_out
@@ -243,11 +239,12 @@ def _bounce_counts(bounced: ArrayLike | None, batch: tuple[int, ...]) -> np.ndar
     if bounced is None:
         return counts.reshape(-1)
     bounced = np.asarray(bounced)
-    shape = bounced.shape
-    # broadcastable to the batch shape itself (np.broadcast_to's rule, without its ~10 µs)
-    fits = bounced.dtype.kind in "biu" and len(shape) <= len(batch) and all(
-        n in (1, m) for n, m in zip(shape[::-1], batch[len(batch) - len(shape):][::-1],
-                                    strict=True))
+    fits = bounced.dtype.kind in "biu"
+    if fits:
+        try:  # broadcastable to the batch shape itself (assignment alone would broadcast more)
+            fits = np.broadcast_shapes(bounced.shape, batch) == batch
+        except ValueError:
+            fits = False
     if fits:
         counts[...] = bounced
     if not fits or (counts < 0).any():  # negative, or a uint64 past int64 wrapped around
@@ -264,7 +261,7 @@ def _take(values: np.ndarray | float, rows: np.ndarray) -> np.ndarray | float:
 
 def _bounce_step(
     start: np.ndarray, free: np.ndarray, spin: np.ndarray | None, h: np.ndarray | float,
-    rows: _Rows, strided: bool, scratch: tuple[_Field, _Stages] | None = None,
+    rows: _Rows, strided: bool,
 ) -> tuple[np.ndarray, np.ndarray | None, tuple[np.ndarray, ...]]:
     """A step of length h (a float or (R, 1)) in which the ball reaches the table: fly to the
     contact, bounce, fly the rest of it. start: the step's initial position, velocity and
@@ -276,10 +273,9 @@ def _bounce_step(
 
     Returns the end position and velocity (2, R, 3), the spin after the bounce and the
     contact: (fraction of h, position, velocity and acceleration before the bounce, and
-    after it). `scratch`: the field of these rows and spins and RK4 scratch for them, made
-    here when not given."""
+    after it)."""
     n = start.shape[1]
-    field, stages = scratch or (_Field(rows, n, rows.lift(spin)), _Stages(n))
+    field, stages = _Field(rows, n, rows.lift(spin)), _Stages(n)
     z0, z1 = start[0, :, 2] - rows.table_z, free[0, :, 2] - rows.table_z
     if strided:
         frac = _hermite_root(z0, z1, start, free[1], field(free[1]), np.reshape(h, -1))
@@ -533,8 +529,4 @@ def _patch_contact(out, nodes, j, rows, contact, stride, h):
     coef = np.empty((2, r, 6, 3))  # (part, R, 6, 3)
     np.multiply(ends, scale, out=coef.reshape(2, r, 2, 3, 3).transpose(0, 2, 3, 1, 4))
     points = basis @ coef  # (R, n, 6) @ (part, R, 6, 3) → (part, R, n, 3)
-    patch = np.where(before[..., None], points[0], points[1])  # (R, n, 3)
-    if r == len(out):  # every row bounced here (samples of one flight, often)
-        out[:, first:stop] = patch
-    else:
-        out[rows, first:stop] = patch
+    out[rows, first:stop] = np.where(before[..., None], points[0], points[1])
