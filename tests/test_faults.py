@@ -391,3 +391,61 @@ def test_a_failed_resume_keeps_its_own_error_when_the_store_is_down(caplog):
     with caplog.at_level("WARNING"):
         record.close(None, ValueError("the resume failed"))  # returns: the caller re-raises
     assert "could not get back its status FINISHED" in caplog.text
+
+
+def test_a_run_killed_between_its_best_and_last_checkpoints_keeps_that_best(make_cfg, tmp_path):
+    """A new best epoch writes best.ckpt, then last.ckpt: a kill between the two leaves a
+    best.ckpt one epoch newer than the last.ckpt the run resumes from, whose state names the
+    best score before it, so Lightning alone let the re-run epoch replace best.ckpt even when
+    it scored worse than the one on disk. Monitoring the epoch number (mode max), every epoch
+    is a new best and the re-run epoch 1 scores the same as the killed one: no better, so
+    best.ckpt must stay the file it is."""
+    import shutil
+
+    common = (*TINY, "logger=none", "test=false", "callbacks.model_checkpoint.monitor=epoch",
+              "callbacks.model_checkpoint.mode=max", "callbacks.early_stopping.monitor=val/loss",
+              "callbacks.early_stopping.mode=min", "callbacks.early_stopping.patience=10")
+    first = make_cfg(*common, "trainer.max_epochs=1")
+    train(first)
+    folder = Path(first.paths.output_dir) / "checkpoints"
+    shutil.copy(folder / "last.ckpt", tmp_path / "last_of_epoch_0.ckpt")
+    train(make_cfg(*common, "trainer.max_epochs=2", f"ckpt_path={folder}/last.ckpt"))
+    assert read_checkpoint(folder / "best.ckpt")["epoch"] == 1
+    # killed after epoch 1's best.ckpt, before its last.ckpt
+    shutil.copy(tmp_path / "last_of_epoch_0.ckpt", folder / "last.ckpt")
+    best_file = (folder / "best.ckpt").stat().st_ino  # an atomic save is a new file
+
+    metrics = train(make_cfg(*common, "trainer.max_epochs=2", f"ckpt_path={folder}/last.ckpt"))
+    assert metrics["best/epoch"] == 1.0
+    assert (folder / "best.ckpt").stat().st_ino == best_file  # not replaced by the re-run
+    assert read_checkpoint(folder / "last.ckpt")["epoch"] == 1
+
+
+def test_a_newer_best_checkpoint_is_taken_only_when_it_is_better_and_of_the_same_run(tmp_path):
+    from tvae.checkpointing import _with_newer_best
+
+    best = tmp_path / "best.ckpt"
+    state = {"dirpath": str(tmp_path), "best_model_path": str(best),
+             "best_model_score": torch.tensor(0.5), "kth_best_model_path": str(best),
+             "kth_value": torch.tensor(0.5), "best_k_models": {str(best): torch.tensor(0.5)}}
+
+    def best_file(score: float, **extra) -> None:
+        torch.save({"callbacks": {"ModelCheckpoint{}": {"best_model_path": str(best),
+                                                        "best_model_score": torch.tensor(score)}},
+                    **extra}, best)
+
+    assert _with_newer_best(state, None, "min") is state  # no file
+    best.write_bytes(b"\0" * 64)
+    assert _with_newer_best(state, None, "min") is state  # not a whole checkpoint
+    best_file(0.5)
+    assert _with_newer_best(state, None, "min") is state  # the state's own best
+    best_file(0.7)
+    assert _with_newer_best(state, None, "min") is state  # worse: the state's stands
+    assert float(_with_newer_best(state, None, "max")["best_model_score"]) == pytest.approx(0.7)
+    best_file(0.3, mlflow_run_id="run-b")
+    assert _with_newer_best(state, "run-a", "min") is state  # another run's
+    newer = _with_newer_best(state, "run-b", "min")
+    assert float(newer["best_model_score"]) == float(newer["kth_value"]) == pytest.approx(0.3)
+    assert newer["kth_best_model_path"] == str(best)
+    top = {k: float(v) for k, v in newer["best_k_models"].items()}
+    assert top == {str(best): pytest.approx(0.3)}

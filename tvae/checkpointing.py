@@ -91,14 +91,22 @@ class BestAndLastCheckpoint(ModelCheckpoint):
                                          ModelCheckpoint.__qualname__, 1)
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        """The state of a run whose folder was moved or copied since names the old folder, and
-        Lightning then drops the best score (the next epoch, however bad, replaced best.ckpt)
-        and the last path (it wrote last-v1.ckpt). Where the folder this callback writes in
-        holds the best checkpoint the state names, the state is read as of that folder."""
+        """Two states that Lightning alone misreads on resume:
+        - a run whose folder was moved or copied since names the old folder, and Lightning then
+          drops the best score (the next epoch, however bad, replaced best.ckpt) and the last
+          path (it wrote last-v1.ckpt). Where the folder this callback writes in holds the best
+          checkpoint the state names, the state is read as of that folder;
+        - a new best epoch writes best.ckpt, then last.ckpt: a run killed between the two
+          resumes from a last.ckpt whose state names an older best score, and a re-run epoch
+          worse than the best on disk would replace it. Where the best checkpoint in this
+          callback's folder holds a better score (of the resumed MLflow run, where known),
+          that score is the best so far."""
         old = state_dict.get("dirpath")
         if old is not None and self.dirpath is not None and old != self.dirpath:
             state_dict = _as_of_folder(state_dict, Path(old), Path(self.dirpath),
                                        self.resumed_run)
+        if state_dict.get("dirpath") == self.dirpath:
+            state_dict = _with_newer_best(state_dict, self.resumed_run, self.mode)
         super().load_state_dict(state_dict)
 
     def on_train_epoch_end(self, trainer: Any, pl_module: Any) -> None:
@@ -128,8 +136,10 @@ def _as_of_folder(state: dict[str, Any], old: Path, new: Path,
         return str(new / Path(path).name) if path and Path(path).parent == old else path
 
     best = state.get("best_model_path")
-    if not best or Path(best).parent != old or \
-            not _holds_best(new / Path(best).name, state, run_id):
+    if not best or Path(best).parent != old:
+        return state
+    saved = _saved_best(new / Path(best).name, run_id)
+    if saved is None or not _same(saved, state.get("best_model_score")):
         return state
     return {**state, "dirpath": str(new), "best_model_path": moved(best),
             "last_model_path": moved(state.get("last_model_path")),
@@ -137,23 +147,43 @@ def _as_of_folder(state: dict[str, Any], old: Path, new: Path,
             "best_k_models": {moved(k): v for k, v in (state.get("best_k_models") or {}).items()}}
 
 
-def _holds_best(path: Path, state: dict[str, Any], run_id: str | None) -> bool:
-    """Whether `path` is the checkpoint whose score `state` calls the best: its own state
-    names a file of that name with that score (in the folder it was written in, which may
-    be neither `state`'s nor `path`'s after moves)."""
+def _with_newer_best(state: dict[str, Any], run_id: str | None, mode: str) -> dict[str, Any]:
+    """`state` with the best score that its best checkpoint holds, where that is better than
+    the state's own (the checkpoint was written after the state's)."""
+    best, score = state.get("best_model_path"), state.get("best_model_score")
+    saved = None if not best or score is None else _saved_best(Path(best), run_id)
+    if saved is None or not _better(saved, score, mode):
+        return state
+    top = {**(state.get("best_k_models") or {}), best: saved}
+    kth = max(top, key=lambda k: float(top[k])) if mode == "min" else \
+        min(top, key=lambda k: float(top[k]))
+    return {**state, "best_model_score": saved, "best_k_models": top,
+            "kth_best_model_path": kth, "kth_value": top[kth]}
+
+
+def _saved_best(path: Path, run_id: str | None) -> Any:
+    """The best score that checkpoint `path` names for a file of its own name (its
+    ModelCheckpoint state, saved in the folder it was written in, which may since have
+    moved), written by MLflow run `run_id` where that is known; None when `path` is no such
+    whole checkpoint."""
     if not path.is_file():
-        return False
+        return None
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception:  # not a whole checkpoint: not the one the state names
-        return False
+        return None
     if run_id is not None and ckpt.get("mlflow_run_id") != run_id:
-        return False
-    saved = ckpt.get("callbacks", {})
-    score = state.get("best_model_score")
-    name = Path(state["best_model_path"]).name
-    return any(isinstance(c, dict) and Path(str(c.get("best_model_path"))).name == name
-               and _same(c.get("best_model_score"), score) for c in saved.values())
+        return None
+    for c in ckpt.get("callbacks", {}).values():
+        if isinstance(c, dict) and c.get("best_model_score") is not None and \
+                Path(str(c.get("best_model_path"))).name == path.name:
+            return c["best_model_score"]
+    return None
+
+
+def _better(a: Any, b: Any, mode: str) -> bool:
+    """Score `a` strictly better than score `b` under ModelCheckpoint's `mode`."""
+    return float(a) < float(b) if mode == "min" else float(a) > float(b)
 
 
 def _same(a: Any, b: Any) -> bool:
