@@ -4,6 +4,7 @@ run always ends with its true status, and a checkpoint on disk is always a whole
 (Bad recorded data: test_data_faults.py; bad prediction input: test_predictor.py.)"""
 
 import errno
+import re
 import signal
 import subprocess
 import sys
@@ -449,3 +450,21 @@ def test_a_newer_best_checkpoint_is_taken_only_when_it_is_better_and_of_the_same
     assert newer["kth_best_model_path"] == str(best)
     top = {k: float(v) for k, v in newer["best_k_models"].items()}
     assert top == {str(best): pytest.approx(0.3)}
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--older-than", "-5"], r"--older-than must be a number of seconds >= 0, got -5\.0"),
+    (["--older-than", "nan"], r"--older-than must be a number of seconds >= 0, got nan"),
+    (["--tracking-uri", "http://127.0.0.1:1"],
+     r"the MLflow store http://127.0.0.1:1 cannot be read: .*Connection refused"),
+])
+def test_the_stale_runs_command_names_a_bad_setting_or_store_in_one_line(argv, message,
+                                                                        capsys, monkeypatch):
+    """A negative age would call every live run stale (and --mark kill it); a store that
+    cannot be reached had ended in MLflow's traceback."""
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+    with pytest.raises(SystemExit) as stopped:
+        runs.main(["stale", *argv])
+    assert stopped.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert re.fullmatch(rf"python -m tvae\.runs: error: {message}.*", err[-1])

@@ -16,12 +16,14 @@ turns RUNNING again, and its end sets the true status.
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from mlflow import MlflowClient
+from mlflow.exceptions import MlflowException
 
 from tvae.config import configured
 
@@ -88,6 +90,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     stale.add_argument("--tracking-uri", default=None,
                        help="MLflow store (default: tvae-train's, under the project root)")
     args = parser.parse_args(argv)
+    if not math.isfinite(args.older_than) or args.older_than < 0:
+        parser.error(f"--older-than must be a number of seconds >= 0, got {args.older_than}")
 
     uri = args.tracking_uri or default_tracking_uri()
     if uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).is_file():
@@ -95,11 +99,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     client = MlflowClient(uri)
     now = time.time()
-    runs = find_stale(client, args.older_than, now)
-    for run in runs:
-        print(f"{run.run_id}  {run.experiment}/{run.name}  silent for {now - run.last_seen:.0f} s")
-    if args.mark:
-        mark_killed(client, runs)
+    try:
+        runs = find_stale(client, args.older_than, now)
+        for run in runs:
+            print(f"{run.run_id}  {run.experiment}/{run.name}  silent for "
+                  f"{now - run.last_seen:.0f} s")
+        if args.mark:
+            mark_killed(client, runs)
+    except MlflowException as exc:
+        parser.exit(2, f"{parser.prog}: error: the MLflow store {uri} cannot be read: "
+                       f"{str(exc).strip().splitlines()[0]}\n")
     verb = "marked KILLED" if args.mark else "stale (--mark marks them KILLED)"
     print(f"{len(runs)} run(s) {verb}")
     return 0
