@@ -127,6 +127,30 @@ def test_a_client_sends_numpy_scalars_as_numbers(server, query):
     np.testing.assert_array_equal(got["samples"], want["samples"])
 
 
+def test_a_client_reads_tensors_and_masked_arrays_as_predict_does(server, query, tiny_run):
+    """A tensor that requires grad had failed in torch's numpy(); a masked array's masked
+    entries had been sent as observations."""
+    import torch
+
+    times, obs, pred = query
+    masked = np.ma.masked_array(obs, mask=np.zeros_like(obs, dtype=bool))
+    masked[3] = np.ma.masked
+    missing = obs.copy()
+    missing[3] = np.nan
+    local = tvae.load_predictor(tiny_run["ckpt"]).predict(times, missing, pred, n_samples=4,
+                                                          seed=2)
+    with Client(server["endpoint"]) as c:
+        got = c.predict(torch.tensor(times), masked, torch.tensor(pred), n_samples=4, seed=2)
+        want = c.predict(times, missing, pred, n_samples=4, seed=2)
+        grad = c.predict(times, torch.tensor(obs, requires_grad=True), pred, n_samples=4,
+                         seed=2)
+    np.testing.assert_array_equal(got["mean"], want["mean"])
+    np.testing.assert_allclose(got["mean"], local.mean, rtol=1e-6)
+    plain = tvae.load_predictor(tiny_run["ckpt"]).predict(times, obs, pred, n_samples=4, seed=2)
+    np.testing.assert_allclose(grad["mean"], plain.mean, rtol=1e-6)
+    assert not np.allclose(got["mean"], grad["mean"])  # the masked row was left out
+
+
 def test_a_client_refuses_what_the_server_would_and_names_a_bad_endpoint(server, query):
     times, obs, pred = query
     with Client(server["endpoint"]) as c:

@@ -80,11 +80,13 @@ class Client:
     def predict(self, times: Any, obs: Any, pred_times: Any, n_samples: int = 30,
                 samples: bool = False, t_start: float | None = None,
                 seed: int | None = None) -> dict[str, np.ndarray]:
-        """mean (K, D), cov (K, D, D), noise_var (D,) and, if asked, samples (S, K, D)."""
-        obs = numbers("obs", obs)
-        message = {"schema": SCHEMA, "times": numbers("times", times).tolist(),
+        """mean (K, D), cov (K, D, D), noise_var (D,) and, if asked, samples (S, K, D).
+        The arrays are read as `Predictor.predict` reads them (tensors as their data, a masked
+        array's masked entries as missing)."""
+        obs = numbers("obs", _local(obs, "obs"))
+        message = {"schema": SCHEMA, "times": numbers("times", _local(times, "times")).tolist(),
                    "obs": np.where(np.isnan(obs), None, obs).tolist(),
-                   "pred_times": numbers("pred_times", pred_times).tolist(),
+                   "pred_times": numbers("pred_times", _local(pred_times, "pred_times")).tolist(),
                    "n_samples": n_samples, "samples": samples, "encoding": self.encoding}
         message.update({k: v for k, v in (("t_start", t_start), ("seed", seed)) if v is not None})
         reply = self.request(message)
@@ -101,6 +103,16 @@ class Client:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _local(value: Any, name: str) -> Any:
+    """A torch tensor or numpy masked array as `predict` reads it (`tvae.query.as_array`,
+    which imports torch: a tensor's owner has it loaded already); anything else as it is."""
+    if isinstance(value, np.ma.MaskedArray) or type(value).__module__.startswith("torch"):
+        from tvae.query import as_array
+
+        return as_array(value, name)
+    return value
 
 
 def numbers(name: str, value: Any) -> np.ndarray:
