@@ -1,5 +1,6 @@
 """The downstream contract: load_predictor(path).predict(times, obs, pred_times, n_samples)."""
 
+import re
 import subprocess
 import sys
 import textwrap
@@ -205,6 +206,20 @@ def test_a_damaged_or_truncated_checkpoint_is_an_error_not_wrong_weights(tiny_ru
     with pytest.raises(ValueError, match="not a tvae checkpoint") as err:
         tvae.load_predictor(pickled)
     assert "weights_only=False" not in str(err.value)  # not the advice to unpickle it anyway
+
+
+@pytest.mark.parametrize("weight", ["forecaster.log_noise", "forecaster.z_in.weight"])
+def test_a_checkpoint_with_non_finite_weights_is_refused_by_name(tiny_run, tmp_path, weight):
+    """A NaN noise had loaded and answered with a NaN measurement covariance; NaN weights
+    would make every forecast non-finite."""
+    ckpt = torch.load(tiny_run["ckpt"], weights_only=True)
+    ckpt["state_dict"][weight] = ckpt["state_dict"][weight].clone()
+    ckpt["state_dict"][weight].view(-1)[0] = float("nan")
+    bad = tmp_path / "diverged.ckpt"
+    torch.save(ckpt, bad)
+    with pytest.raises(ValueError, match=rf"diverged\.ckpt: checkpoint holds non-finite "
+                                         rf"\(NaN/inf\) weights in {re.escape(weight)}: "):
+        tvae.load_predictor(bad)
 
 
 def test_bfloat16_rounds_the_decoder_but_stays_the_same_model(tiny_run, predictor, flight):

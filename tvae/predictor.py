@@ -267,6 +267,12 @@ def load_predictor(
         return Predictor(OnnxForecaster(path), "tvae")
     ckpt = read_checkpoint(path)
     kind = ckpt[FORMAT_KEY]["kind"]
+    bad = [name for name, v in ckpt["state_dict"].items()
+           if isinstance(v, torch.Tensor) and v.is_floating_point() and not v.isfinite().all()]
+    if bad:  # (its forecasts, or their noise variance, would be NaN)
+        raise ValueError(f"{path}: checkpoint holds non-finite (NaN/inf) weights in "
+                         f"{', '.join(bad[:4])}{' …' if len(bad) > 4 else ''}: the training that "
+                         f"wrote it diverged; load an earlier checkpoint")
     if dtype != "float32" and kind != "tvae":
         raise ValueError(f"dtype={dtype!r} is only available for tvae models, not {kind}")
     try:
