@@ -468,3 +468,25 @@ def test_the_stale_runs_command_names_a_bad_setting_or_store_in_one_line(argv, m
     assert stopped.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert re.fullmatch(rf"python -m tvae\.runs: error: {message}.*", err[-1])
+
+
+def test_a_state_of_another_folder_names_no_best_checkpoint_of_this_run(tmp_path):
+    """Only last.ckpt copied to a new folder: its state names the old folder's best.ckpt,
+    which Lightning kept as the best path, so a resume that failed before its first epoch
+    tagged and uploaded that file (another folder's, maybe another run's) as its best."""
+    from tvae.checkpointing import BestAndLastCheckpoint
+
+    old, new = tmp_path / "old", tmp_path / "new"
+    old.mkdir()
+    torch.save({"callbacks": {}}, old / "best.ckpt")
+    state = {"dirpath": str(old), "best_model_path": str(old / "best.ckpt"),
+             "best_model_score": torch.tensor(0.5), "last_model_path": str(old / "last.ckpt"),
+             "kth_best_model_path": str(old / "best.ckpt"), "kth_value": torch.tensor(0.5),
+             "best_k_models": {str(old / "best.ckpt"): torch.tensor(0.5)}, "monitor": "val/loss"}
+    callback = BestAndLastCheckpoint(dirpath=str(new), filename="best", monitor="val/loss")
+    with pytest.warns(UserWarning, match="dirpath has changed"):
+        callback.load_state_dict(state)
+    assert callback.best_model_path == "" and callback.best_model_score is None
+    same = BestAndLastCheckpoint(dirpath=str(old), filename="best", monitor="val/loss")
+    same.load_state_dict(state)  # its own folder: everything restored
+    assert same.best_model_path == str(old / "best.ckpt") and float(same.best_model_score) == 0.5

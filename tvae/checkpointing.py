@@ -100,13 +100,17 @@ class BestAndLastCheckpoint(ModelCheckpoint):
           resumes from a last.ckpt whose state names an older best score, and a re-run epoch
           worse than the best on disk would replace it. Where the best checkpoint in this
           callback's folder holds a better score (of the resumed MLflow run, where known),
-          that score is the best so far."""
+          that score is the best so far.
+        A state still of another folder keeps no best path either (Lightning keeps that one):
+        the file there is not this run's, and would be tagged and uploaded as its best."""
         old = state_dict.get("dirpath")
         if old is not None and self.dirpath is not None and old != self.dirpath:
             state_dict = _as_of_folder(state_dict, Path(old), Path(self.dirpath),
                                        self.resumed_run)
         if state_dict.get("dirpath") == self.dirpath:
             state_dict = _with_newer_best(state_dict, self.resumed_run, self.mode)
+        elif self.dirpath is not None:
+            state_dict = {**state_dict, "best_model_path": ""}
         super().load_state_dict(state_dict)
 
     def on_train_epoch_end(self, trainer: Any, pl_module: Any) -> None:
