@@ -164,9 +164,11 @@ def test_the_summary_command_names_the_studies_when_one_is_unknown(tmp_path, cap
 @pytest.mark.parametrize("storage, match", [
     ("bogus://x", "study storage 'bogus://x' cannot be opened: Can't load plugin"),
     ("sqlite:///{tmp}/none.db", "no study database at .*none.db"),
+    ("sqlite:///{tmp}/text.db", "cannot be opened: .*file is not a database"),
 ])
 def test_the_summary_command_names_a_storage_it_cannot_read_and_creates_none(
         tmp_path, capsys, storage, match):
+    (tmp_path / "text.db").write_text("not a database\n")
     with pytest.raises(SystemExit):
         sweeps_main(["--storage", storage.format(tmp=tmp_path)])
     assert re.search(match, capsys.readouterr().err)
@@ -432,8 +434,13 @@ def test_a_stale_trial_whose_run_is_in_another_store_is_still_queued_again(tmp_p
     assert dead.state == TrialState.FAIL and retry.state == TrialState.WAITING
 
 
-@pytest.mark.parametrize("url", ["sqlit:///x.db", "postgres://nobody@localhost/x"])
-def test_a_storage_that_cannot_be_opened_is_named(url):
-    with pytest.raises(ValueError, match=rf"study storage '{url}' \(hydra.sweeper.storage\) "
-                                         r"cannot be opened"):
+@pytest.mark.parametrize("url", ["sqlit:///x.db", "postgres://nobody@localhost/x",
+                                 "sqlite:///{tmp}/text.db", "mysql://nobody@localhost/x"])
+def test_a_storage_that_cannot_be_opened_is_named(url, tmp_path):
+    """A bad URL, a server that is not there, a file that is no database (it had ended in
+    sqlalchemy's traceback), a dialect whose driver is not installed (optuna's ImportError)."""
+    (tmp_path / "text.db").write_text("not a database\n")
+    url = url.format(tmp=tmp_path)
+    with pytest.raises(ValueError, match=rf"study storage '{re.escape(url)}' "
+                                         r"\(hydra.sweeper.storage\) cannot be opened"):
         StudyConfig("s", url).open_storage()

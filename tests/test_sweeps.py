@@ -184,6 +184,30 @@ def test_a_killed_worker_a_rerun_with_pruning_and_the_retrain_command(
     assert OmegaConf.to_container(own, resolve=True) == logged
 
 
+def test_a_study_at_its_cap_retries_a_dead_workers_trial_instead_of_counting_it(
+        tmp_path, monkeypatch, mlflow_uri):
+    """max_trials_total counts RUNNING trials; a dead worker's trial stays RUNNING until a
+    sweep fails it, and a sweep that found the study at its cap had stopped before failing
+    it: the study stayed a trial short for good, however often it was rerun."""
+    storage = f"sqlite:///{tmp_path}/optuna.db"
+    study = optuna.create_study(study_name="hopeless", storage=optuna.storages.RDBStorage(
+        storage, heartbeat_interval=1, grace_period=3))
+    dead = study.ask({"model.optimizer.lr": optuna.distributions.CategoricalDistribution(
+        [3e-3, 1e-12])})  # a worker's trial: one heartbeat, then the worker died
+    study._storage.record_heartbeat(dead._trial_id)
+    time.sleep(5)  # past the grace period (sqlite's clock counts whole seconds)
+
+    sweep_here(monkeypatch, tmp_path, "hparams_search=hopeless", TEST_SWEEPS,
+               *job(mlflow_uri, "sweep_capped"), f"hydra.sweeper.storage={storage}",
+               *FAST_HEARTBEAT, "hydra.sweeper.n_trials=1", "hydra.sweeper.max_retries=1",
+               "hydra.sweeper.max_trials_total=1", f"hydra.sweep.dir={tmp_path}/capped")
+
+    trials = optuna.load_study(study_name="hopeless", storage=storage).trials
+    assert [t.state for t in trials] == [TrialState.FAIL, TrialState.COMPLETE]
+    assert trials[1].system_attrs["retry_history"] == [0]
+    assert trials[1].params["model.optimizer.lr"] == dead.params["model.optimizer.lr"]
+
+
 def test_failing_trials_are_fail_and_the_sweep_goes_on_within_the_budget(
         tmp_path, monkeypatch, capsys, mlflow_uri):
     storage = f"sqlite:///{tmp_path}/optuna.db"

@@ -101,8 +101,7 @@ class StudyConfig:
                 if not attempts:
                     raise
                 time.sleep(0.2 + random.random())
-            except (sqlalchemy.exc.ArgumentError, sqlalchemy.exc.OperationalError,
-                    sqlalchemy.exc.NoSuchModuleError, ModuleNotFoundError) as exc:
+            except storage_errors() as exc:
                 message = str(exc).strip().splitlines()[0]
                 raise SweepError(f"study storage {self.storage!r} (hydra.sweeper.storage) "
                                  f"cannot be opened: {message}") from None
@@ -114,6 +113,16 @@ class StudyConfig:
             return storage.get_trial_id_from_study_id_trial_number(study_id, number)
         except KeyError:
             raise KeyError(f"study {self.name!r} in {self.storage} has no trial {number}") from None
+
+
+def storage_errors() -> tuple[type[BaseException], ...]:
+    """What opening a study storage raises for a storage that is not one: a bad URL, an
+    unknown dialect or a missing driver, a server that cannot be reached, a file that is no
+    database."""
+    import sqlalchemy.exc
+
+    return (sqlalchemy.exc.ArgumentError, sqlalchemy.exc.DatabaseError,
+            sqlalchemy.exc.NoSuchModuleError, ImportError)
 
 
 class StaleTrial:
@@ -258,8 +267,6 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--storage", default=None, help="default: paths.optuna_storage")
     args = parser.parse_args(argv)
     storage = args.storage or default_storage()
-    import sqlalchemy.exc
-
     database = storage.partition("?")[0].removeprefix("sqlite:///")
     if storage.startswith("sqlite:///") and database not in ("", ":memory:") and \
             not Path(database).is_file():  # (reading must not create one)
@@ -267,8 +274,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         with sqlite_creation_lock(storage):
             names = optuna.get_all_study_names(storage)
-    except (sqlalchemy.exc.ArgumentError, sqlalchemy.exc.OperationalError,
-            sqlalchemy.exc.NoSuchModuleError, ModuleNotFoundError) as exc:
+    except storage_errors() as exc:
         parser.error(f"study storage {storage!r} cannot be opened: "
                      f"{str(exc).strip().splitlines()[0]}")
     if args.study is None:

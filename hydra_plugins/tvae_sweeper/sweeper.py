@@ -146,9 +146,13 @@ class TvaeSweeper(Sweeper):
             try:
                 while True:
                     while (len(in_flight) < self.n_jobs and asked < self.n_trials + retries
-                           and not over_budget and not self._study_full(study)):
-                        with experimental_ok():  # a worker that died since: fail, retry
+                           and not over_budget):
+                        # a worker that died since: fail, retry; before the cap is counted,
+                        # which counts its trial while it is RUNNING
+                        with experimental_ok():
                             optuna.storages.fail_stale_trials(study)
+                        if self._study_full(study):
+                            break
                         trial = self._ask(study, storage, space)
                         in_flight[trial.number] = self.study_config.trial_id(storage, trial.number)
                         heartbeat.add(in_flight[trial.number])
