@@ -1,6 +1,7 @@
 """Evaluation metrics on predictions with known answers, and the eval / compare entry points."""
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -161,10 +162,36 @@ def test_bad_compare_settings_are_refused_before_any_model_runs(make_cfg, tmp_pa
     with pytest.raises(ValueError, match=r"reference='b' names none of the models.*\['a'\]"):
         compare(make_cfg(*base, "reference=b", config_name="compare"))
     with pytest.raises(ValueError, match=r"robustness takes \[dropped fraction, outlier "
-                                         r"fraction\] pairs in \[0, 1\].*got 0.5"):
+                                         r"fraction\] pairs in \[0, 1\).*got 0.5"):
         compare(make_cfg(*base, "robustness=[0.5]", config_name="compare"))
     with pytest.raises(ValueError, match="robustness takes"):
         compare(make_cfg(*base, "robustness=[[0,2]]", config_name="compare"))
+    with pytest.raises(ValueError, match=r"robustness takes.*got \[1, 0\]"):  # all dropped
+        compare(make_cfg(*base, "robustness=[[1,0]]", config_name="compare"))
+
+
+@pytest.mark.parametrize("text", ["{not json", '{"a": {"kind": "tvae"}}', "[1, 2]"])
+def test_a_saved_result_that_is_not_one_is_named(make_cfg, tmp_path, text):
+    """A malformed results file had ended in json's or a KeyError's traceback."""
+    bad = tmp_path / "results.json"
+    bad.write_text(text)
+    cfg = make_cfg(f"+results.a={bad}", *_eval_overrides(tmp_path), config_name="compare")
+    with pytest.raises(ValueError, match=rf"results\.a={re.escape(str(bad))} is not a "
+                                         r"results\.json of tvae-eval or tvae-cv"):
+        compare(cfg)
+
+
+def test_a_model_is_not_scored_on_data_of_another_grid(tiny_run, make_cfg, tmp_path):
+    """Flights at another rate (or of another horizon) put every observation at the wrong
+    grid step: scored silently, the numbers were those of another problem."""
+    for override in ("data.rate_hz=100", "data.horizon=0.9"):
+        for cfg in (make_cfg(f"ckpt={tiny_run['ckpt']}", *_eval_overrides(tmp_path), override,
+                             config_name="eval"),
+                    make_cfg(f"+models.a={tiny_run['ckpt']}", *_eval_overrides(tmp_path),
+                             override, config_name="compare")):
+            with pytest.raises(ValueError, match=r"the data \(\d+ steps of .* s, D = 3\) is "
+                                                 r"not the model's \(\d+ steps of"):
+                (evaluate if cfg.get("ckpt") else compare)(cfg)
 
 
 def test_given_past_the_models_horizon_is_an_error():

@@ -133,7 +133,8 @@ def test_the_summary_counts_states_and_prints_the_pareto_front_with_runs_and_che
     def done(a: int, values: list[float]) -> dict:
         return {"params": {"a": a}, "values": values, "user_attrs": {
             "mlflow_run_id": f"run{a}", "checkpoint": f"/c/{a}.ckpt",
-            "overrides": ["hparams_search=tvae_pareto", "data=real", f"a={a}"]}}
+            "overrides": ["hparams_search=tvae_pareto", "data=real", f"a={a}",
+                          "data.path=/d/f.csv", "+data.x=1", "database=2"]}}
 
     study = _study_with(["minimize", "minimize"], [
         done(1, [0.1, 9e6]), done(2, [0.2, 1e6]), done(3, [0.3, 5e6]),  # 3 is dominated by 2
@@ -145,9 +146,10 @@ def test_the_summary_counts_states_and_prints_the_pareto_front_with_runs_and_che
     assert "Pareto front of val/err_mean vs cost/predict_flops: 2 trials" in text
     assert "trial 0: val/err_mean=0.1, cost/predict_flops=9e+06" in text and "trial 2" not in text
     assert "MLflow run: run2" in text and "checkpoint: /c/2.ckpt" in text
-    assert ("retrain:    tvae-train hparams_search=tvae_pareto data=real a=2 hydra.mode=RUN"
-            in text)
-    assert "evaluate:   tvae-eval ckpt=/c/1.ckpt" in text
+    assert ("retrain:    tvae-train hparams_search=tvae_pareto data=real a=2 "
+            "data.path=/d/f.csv +data.x=1 database=2 hydra.mode=RUN" in text)
+    # scored on the data it trained on (another one's grid would be refused)
+    assert "evaluate:   tvae-eval ckpt=/c/1.ckpt data=real data.path=/d/f.csv +data.x=1\n" in text
 
 
 def test_the_summary_command_names_the_studies_when_one_is_unknown(tmp_path, capsys):

@@ -237,13 +237,7 @@ def _flights(cfg: DictConfig, config: dict[str, Any], ckpt: Path, run_id: str | 
     silence_benign_warnings()
     dm = instantiate(cfg, "data")
     dm.setup("fit")
-    spec = dm.spec
-    if (spec.n_steps, spec.dim) != (config["n_steps"], config["dim"]) or \
-            not math.isclose(spec.dt, config["dt"], rel_tol=1e-6):
-        raise ValueError(f"the data ({spec.n_steps} steps of {spec.dt:.4g} s, D = {spec.dim}) "
-                         f"is not the model's ({config['n_steps']} steps of {config['dt']:.4g} "
-                         f"s, D = {config['dim']}): give the data it was trained on (data=real, "
-                         "data.horizon, data.rate_hz)")
+    dm.spec.check_model_grid(config["n_steps"], config["dt"], config["dim"])
     split = dm.split()
     if split is not None:
         model_split = run_split(ckpt, run_id, cfg.paths.mlflow_uri)

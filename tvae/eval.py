@@ -23,7 +23,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from tvae import metrics, scoring
 from tvae.checkpoint import read_checkpoint
 from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
-from tvae.forecaster import flight_arrays
+from tvae.forecaster import DataSpec, flight_arrays
 from tvae.heldout import SeenFlightsError, check_unseen, run_split
 from tvae.predictor import Predictor, load_predictor
 from tvae.query import check_count, check_seed
@@ -188,10 +188,18 @@ def evaluate_predictor(predictor: Predictor, flights: list[tuple[np.ndarray, np.
     return summarise(score_predictor(predictor, flights, ids, cfg), predictor, cfg)
 
 
-def _flights(cfg: DictConfig) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[str],
-                                        dict[str, Any] | None]:
-    """The test flights of cfg.data, their ids (recorded ids, else their indices) and the
-    data's split (None for data without ids)."""
+@dataclass(frozen=True)
+class _TestFlights:
+    """The test flights of cfg.data, their ids (recorded ids, else their indices), the data's
+    split (None for data without ids) and grid."""
+
+    flights: list[tuple[np.ndarray, np.ndarray]]
+    ids: list[str]
+    split: dict[str, Any] | None
+    spec: DataSpec
+
+
+def _flights(cfg: DictConfig) -> _TestFlights:
     silence_benign_warnings()
     dm = instantiate(cfg, "data")
     dm.setup("test")
@@ -199,12 +207,16 @@ def _flights(cfg: DictConfig) -> tuple[list[tuple[np.ndarray, np.ndarray]], list
     if not flights:
         raise ValueError("the test set is empty")
     split = dm.split()
-    return flights, split["test"] if split else [str(i) for i in range(len(flights))], split
+    return _TestFlights(flights, split["test"] if split else [str(i) for i in range(len(flights))],
+                        split, dm.spec)
 
 
-def _check_unseen(ckpt: str, run_id: str | None, cfg: DictConfig, split: dict[str, Any] | None,
-                  ids: list[str]) -> None:
-    """The test flights scored here must be none the model trained or validated on."""
+def _check_scorable(predictor: Predictor, ckpt: str, run_id: str | None, cfg: DictConfig,
+                    test: _TestFlights) -> None:
+    """The test flights scored here must be on the model's grid and none of those it trained or
+    validated on."""
+    test.spec.check_model_grid(predictor.n_steps, predictor.dt, predictor.dim)
+    split, ids = test.split, test.ids
     if split is not None:
         check_unseen(run_split(ckpt, run_id, cfg.tracking_uri), split, ids, ("train", "val"),
                      "scored here")
@@ -256,9 +268,9 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     check_settings(cfg)
     ckpt, run_id = resolve_model(refs[0], cfg.tracking_uri)
     predictor = load_predictor(ckpt)
-    flights, ids, split = _flights(cfg)
-    _check_unseen(ckpt, run_id, cfg, split, ids)
-    result = evaluate_predictor(predictor, flights, cfg, ids)
+    test = _flights(cfg)
+    _check_scorable(predictor, ckpt, run_id, cfg, test)
+    result = evaluate_predictor(predictor, test.flights, cfg, test.ids)
     files = write_outputs({predictor.kind: result}, Path(cfg.output_dir))
     if cfg.log_to_mlflow:
         _log_to_mlflow(cfg.tracking_uri, cfg.task_name, run_id, _scalar_metrics(result), files,
@@ -289,12 +301,13 @@ def compare(cfg: DictConfig) -> dict[str, dict]:
                          "results")
     results = {name: _saved_result(path, name) for name, path in saved.items()}
     if models:
-        flights, ids, split = _flights(cfg)
+        test = _flights(cfg)
         for name, ref in models.items():
             ckpt, run_id = resolve_model(ref, cfg.tracking_uri)
-            _check_unseen(ckpt, run_id, cfg, split, ids)
+            predictor = load_predictor(ckpt)
+            _check_scorable(predictor, ckpt, run_id, cfg, test)
             log.info("evaluating %s (%s)", name, ckpt)
-            results[name] = evaluate_predictor(load_predictor(ckpt), flights, cfg, ids)
+            results[name] = evaluate_predictor(predictor, test.flights, cfg, test.ids)
     out = Path(cfg.output_dir)
     files = write_outputs(results, out)
     if reference:
@@ -304,7 +317,7 @@ def compare(cfg: DictConfig) -> dict[str, dict]:
         log.info("\n%s", files[-1].read_text())
     if robustness:
         files.append(out / "robustness.md")
-        files[-1].write_text(robustness_table(models, flights, robustness, cfg))
+        files[-1].write_text(robustness_table(models, test.flights, robustness, cfg))
         log.info("\n%s", files[-1].read_text())
     if cfg.log_to_mlflow:
         _log_to_mlflow(cfg.tracking_uri, cfg.task_name, None, {}, files,
@@ -313,12 +326,27 @@ def compare(cfg: DictConfig) -> dict[str, dict]:
     return results
 
 
+# what a saved result must hold for the table, the figures and the ratios (`summarise`)
+RESULT_KEYS = frozenset({"n_flights", "error_mean", "error_end", "loglik_mean", "energy_mean",
+                         "coverage", "ci", "calibration", "horizon", "vs_given", "flights",
+                         "dt"})
+
+
 def _saved_result(path: str, name: str) -> dict[str, Any]:
     """One model's entry of a results.json (`tvae-eval`, `tvae-cv`): the only one, or `name`."""
     file = Path(path)
     if not file.is_file():
         raise FileNotFoundError(f"results.{name}={path}: no such file")
-    saved = json.loads(file.read_text())
+    try:
+        saved = json.loads(file.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"results.{name}={path} is not a results.json of tvae-eval or "
+                         f"tvae-cv: {exc}") from None
+    if not isinstance(saved, dict) or not saved or \
+            not all(isinstance(r, dict) and r.keys() >= RESULT_KEYS for r in saved.values()):
+        raise ValueError(f"results.{name}={path} is not a results.json of tvae-eval or "
+                         f"tvae-cv: it needs one entry per model, each with "
+                         f"{', '.join(sorted(RESULT_KEYS))}")
     if len(saved) == 1:
         return next(iter(saved.values()))
     if name not in saved:
@@ -359,8 +387,8 @@ def cross_validate(cfg: DictConfig) -> dict[str, Any]:
         if trained.best_checkpoint is None:
             raise ValueError("cross-validation needs the checkpoint callback (callbacks=default)")
         predictor = load_predictor(trained.best_checkpoint)
-        flights, fold_ids, _ = _flights(fold)
-        parts.append(score_predictor(predictor, flights, fold_ids, settings))
+        test = _flights(fold)
+        parts.append(score_predictor(predictor, test.flights, test.ids, settings))
     name = settings.get("name") or (cfg.get("tags") or {}).get("variant") or predictor.kind
     result = summarise(FlightEvaluation.concat(parts), predictor, settings)
     result["folds"] = int(settings.folds)
@@ -380,9 +408,9 @@ def _robustness_rows(rows: Any) -> list[tuple[float, float]]:
     for row in rows:
         pair = list(row) if isinstance(row, list | tuple) or OmegaConf.is_list(row) else [row]
         if len(pair) != 2 or not all(isinstance(x, int | float) and not isinstance(x, bool)
-                                     and 0 <= x <= 1 for x in pair):
+                                     and 0 <= x < 1 for x in pair):
             raise ValueError(f"robustness takes [dropped fraction, outlier fraction] pairs "
-                             f"in [0, 1], e.g. robustness=[[0,0],[0.1,0]], got {row!r}")
+                             f"in [0, 1), e.g. robustness=[[0,0],[0.1,0]], got {row!r}")
         pairs.append((float(pair[0]), float(pair[1])))
     return pairs
 

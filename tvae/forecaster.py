@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol, get_args, get_origin, get_type_hints
@@ -39,6 +40,16 @@ class DataSpec:
 
     def as_dict(self) -> dict[str, Any]:
         return _primitive(dataclasses.asdict(self))
+
+    def check_model_grid(self, n_steps: int, dt: float, dim: int) -> None:
+        """ValueError unless a model's grid (n_steps of dt, D = dim) is this data's: a model
+        scored or fitted on another grid reads every time at the wrong step."""
+        if (self.n_steps, self.dim) != (n_steps, dim) or \
+                not math.isclose(self.dt, dt, rel_tol=1e-6):
+            raise ValueError(f"the data ({self.n_steps} steps of {self.dt:.4g} s, D = "
+                             f"{self.dim}) is not the model's ({n_steps} steps of {dt:.4g} s, "
+                             f"D = {dim}): give the data it was trained on (data=real, "
+                             "data.horizon, data.rate_hz)")
 
 
 class RecordedFlight(Protocol):

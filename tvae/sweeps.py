@@ -256,7 +256,9 @@ def _describe(trial: FrozenTrial, names: list[str]) -> list[str]:
              f"  checkpoint: {ckpt}",
              f"  retrain:    {retrain}"]
     if ckpt:
-        lines.append(f"  evaluate:   {shlex.join(['tvae-eval', f'ckpt={ckpt}'])}")
+        data = [o for o in trial.user_attrs.get("overrides") or []
+                if o.lstrip("+~").split("=")[0].split(".")[0] == "data"]
+        lines.append(f"  evaluate:   {shlex.join(['tvae-eval', f'ckpt={ckpt}', *data])}")
     return lines
 
 
