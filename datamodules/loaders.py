@@ -23,7 +23,7 @@ import pickle
 import warnings
 import zipfile
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -187,8 +187,8 @@ def _read_text(path: Path) -> str:
 
 def _read_csv(path: Path) -> tuple[dict[str, list[str]], _Lines]:
     """The columns, and where each row is in the file (blank lines are skipped)."""
-    reader = csv.reader(io.StringIO(_read_text(path), newline=""))
-    header = next(reader, None)
+    rows = _numbered_rows(path, csv.reader(io.StringIO(_read_text(path), newline="")))
+    _, _, header = next(rows, (0, 0, None))
     if header is None:
         raise ValueError(f"{path} is empty")
     if len(header) == 1 and any(d in header[0].strip() for d in _OTHER_DELIMITERS):
@@ -200,18 +200,36 @@ def _read_csv(path: Path) -> tuple[dict[str, list[str]], _Lines]:
         raise ValueError(f"{path}: the header names column(s) {twice} more than once")
     columns: dict[str, list[str]] = {name: [] for name in names}
     lines = []
-    for row in reader:
-        line = reader.line_num  # (of the row's last line: a quoted cell may span lines)
+    for first, line, row in rows:
         if not row:
             continue
         lines.append(line)
         if len(row) != len(names):
-            raise ValueError(f"{path}, line {line}: {len(row)} cells, header has {len(names)}")
+            where = f"line {line}" if first == line else \
+                f"lines {first}-{line} (one row: a quoted cell spans them)"
+            raise ValueError(f"{path}, {where}: {len(row)} cells, header has {len(names)}")
         for name, cell in zip(names, row, strict=True):
             columns[name].append(cell)
     if not columns[names[0]]:
         raise ValueError(f"{path} has a header but no rows")
     return columns, _Lines("line", np.asarray(lines))
+
+
+def _numbered_rows(path: Path, reader: Any) -> Iterator[tuple[int, int, list[str]]]:
+    """(first line, last line, row) of a csv reader's rows (a quoted cell may span lines);
+    the csv module's errors as a ValueError naming the line where the row that failed
+    starts (an unclosed quote reads the rest of the file as one cell, past its size limit)."""
+    start = 1
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as exc:
+            raise ValueError(f"{path}, line {start}: {exc} (a quote \" opened in that row and "
+                             f"never closed?)") from None
+        yield start, reader.line_num, row
+        start = reader.line_num + 1
 
 
 def _read_parquet(path: Path) -> tuple[dict[str, list], _Lines]:

@@ -68,6 +68,14 @@ def _parquet_bytes(tmp_path):
         ("corrupt.parquet", lambda tmp: _parquet_bytes(tmp)[:300], "not a readable Parquet"),
         ("text.parquet", lambda _: (HEADER + _rows("a", 12)).encode(), "not a readable Parquet"),
         ("garbage.npz", lambda _: b"not a zip archive at all", "not a readable legacy npz"),
+        # an unclosed quote: the csv module reads the rest as one cell (its traceback had no
+        # file name), past its size limit in a long file, else a row of too few cells
+        ("quote.csv", lambda _: (HEADER + _rows("a", 3) + 'a,"0.03,0,0,1\n' + _rows("a", 9000)
+                                 ).encode(),
+         r"line 5: field larger than field limit .*a quote \" opened in that row"),
+        ("short_quote.csv", lambda _: (HEADER + _rows("a", 3) + 'a,"0.03,0,0,1\n'
+                                       + _rows("a", 5)).encode(),
+         r"lines 5-10 \(one row: a quoted cell spans them\): 2 cells, header has 5"),
     ],
 )
 def test_unreadable_files_are_errors_that_name_the_file_and_cause(tmp_path, name, content,
