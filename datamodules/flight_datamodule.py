@@ -367,25 +367,26 @@ class RealDataModule(FlightDataModule):
             order = np.random.default_rng(self.seed + 104_729).permutation(len(train_val))
             n_keep = max(2, int(round(self.train_fraction * len(train_val))))
             train_val = [train_val[i] for i in sorted(order[:n_keep])]
-        self.ids = {"train_val": [i for i, _ in train_val], "test": [i for i, _ in test]}
-        train_val_flights, test_flights = [f for _, f in train_val], [f for _, f in test]
         summary = {**report.summary(), "rate_hz": self.rate_hz, "outliers": 0}
         if self.outlier_mad is not None:
-            train_val_flights, test_flights, fence = self._remove_outliers(train_val_flights,
-                                                                           test_flights)
+            train_val, test, fence = self._remove_outliers(train_val, test)
             summary.update(outliers=fence["train_val"] + fence["test"], outlier_fence=fence)
+            train_val, test = (self._keep_observed(part, summary) for part in (train_val, test))
+        self.ids = {"train_val": [i for i, _ in train_val], "test": [i for i, _ in test]}
         self._summary = summary
         log.info("%s", _describe(summary))
-        return train_val_flights, test_flights
+        return [f for _, f in train_val], [f for _, f in test]
 
     def _remove_outliers(
-        self, train_val: list[Flight], test: list[Flight]
-    ) -> tuple[list[Flight], list[Flight], dict]:
-        """Gross outliers made missing by a fence fitted on the non-test flights only, and the
-        fence with its counts."""
-        fence = OutlierFence.fit(train_val, self.outlier_mad)
-        train_val, n_train_val = fence.remove(train_val)
-        test, n_test = fence.remove(test)
+        self, train_val: list[tuple[str, Flight]], test: list[tuple[str, Flight]]
+    ) -> tuple[list[tuple[str, Flight]], list[tuple[str, Flight]], dict]:
+        """Gross outliers of (id, flight) pairs made missing by a fence fitted on the non-test
+        flights only, and the fence with its counts."""
+        fence = OutlierFence.fit([f for _, f in train_val], self.outlier_mad)
+        fenced, n_train_val = fence.remove([f for _, f in train_val])
+        train_val = [(i, f) for (i, _), f in zip(train_val, fenced, strict=True)]
+        fenced, n_test = fence.remove([f for _, f in test])
+        test = [(i, f) for (i, _), f in zip(test, fenced, strict=True)]
         if n_train_val + n_test:
             warnings.warn(
                 f"{self.path}: {n_train_val} training/validation and {n_test} test positions "
@@ -395,6 +396,27 @@ class RealDataModule(FlightDataModule):
         return train_val, test, {"mad": self.outlier_mad, "low": _json_bounds(fence.low),
                                  "high": _json_bounds(fence.high), "train_val": n_train_val,
                                  "test": n_test}
+
+    def _keep_observed(self, flights: list[tuple[str, Flight]],
+                       summary: dict) -> list[tuple[str, Flight]]:
+        """The (id, flight) pairs left with min_observations observations by the fence; the
+        others are dropped and counted in `summary`, as the loader drops flights with too few
+        (a flight of gross outliers only had been kept with none)."""
+        need = self.read_args["min_observations"]
+        kept = [(i, f) for i, f in flights if np.isfinite(f.positions).all(1).sum() >= need]
+        if len(kept) < len(flights):
+            ids = {i for i, _ in kept}
+            gone = [(i, f) for i, f in flights if i not in ids]
+            what = "flights with too few observations left by the outlier fence dropped"
+            summary["repairs"] = dict(sorted({**summary["repairs"], what: summary[
+                "repairs"].get(what, 0) + len(gone)}.items()))
+            summary["flights_kept"] -= len(gone)
+            summary["flights_dropped"] += len(gone)
+            summary["rows_kept"] -= sum(len(f.times) for _, f in gone)
+            warnings.warn(f"{self.path}: flights {[i for i, _ in gone]} dropped: fewer than "
+                          f"min_observations={need} observations left inside the outlier "
+                          f"fence", stacklevel=2)
+        return kept
 
     def split(self) -> dict[str, list[str]] | None:
         train_val = self.ids["train_val"]

@@ -308,7 +308,7 @@ def _group(
     blocks = np.count_nonzero(np.r_[True, ids[1:] != ids[:-1]])
     flights = [(times[rows[b:e]], pos[rows[b:e]])
                for b, e in zip(bounds[:-1], bounds[1:], strict=True)]
-    return [str(ids[rows[b]]) for b in bounds[:-1]], flights, blocks - len(names)
+    return [str(ids[rows[b]]) for b in bounds[:-1]], flights, int(blocks - len(names))
 
 
 def _read_legacy_npz(

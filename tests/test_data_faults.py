@@ -222,6 +222,25 @@ def test_a_gross_outlier_is_made_missing_and_kept_out_of_the_standardisation(tmp
                       + kept.test_flights]) == 1e6
 
 
+def test_a_flight_the_fence_leaves_too_few_observations_is_dropped_and_counted(tmp_path):
+    """A flight of gross outliers only had been kept, counted as kept, with no observation."""
+    path = _flights_csv(tmp_path, extra="".join(f"far,{i * 0.01!r},1e6,1e6,1e6\n"
+                                                for i in range(40)))
+    with pytest.warns(UserWarning, match=r"flights \['far'\] dropped: fewer than "
+                                         r"min_observations=10 observations left inside"):
+        dm = _dm(path)
+        dm.setup()
+    s = dm.load_summary()
+    assert (s["flights_read"], s["flights_kept"], s["flights_dropped"]) == (11, 10, 1)
+    assert s["rows_kept"] == 400 and s["outliers"] == 40  # positions made missing
+    assert s["repairs"] == {"flights with too few observations left by the outlier fence "
+                            "dropped": 1}
+    split = dm.split()
+    assert "far" not in [*split["train"], *split["val"], *split["test"]]
+    assert all(np.isfinite(f.positions).all(1).sum() >= 10
+               for f in dm.train_flights + dm.val_flights + dm.test_flights)
+
+
 def test_the_fence_is_robust_and_leaves_axes_without_spread_alone():
     rng = np.random.default_rng(0)
     pos = np.column_stack([rng.normal(size=200), np.full(200, 0.79), rng.normal(size=200)])
@@ -276,6 +295,7 @@ def test_the_load_summary_counts_what_was_read_repaired_and_dropped(tmp_path, ca
                             "flights with too few observations dropped": 1,
                             "repeated time stamps (averaged on the grid)": 1,
                             "rows with a non-finite time dropped": 1}
+    assert all(type(n) is int for n in s["repairs"].values())  # (numpy's were logged as text)
     assert s["flight_duration_s"] == pytest.approx({"min": 0.39, "median": 0.39, "max": 0.39})
     assert s["rate_found_hz"] == pytest.approx(100.0) and s["rate_hz"] == 100.0
     assert s["time_unit"] == "s" and s["path"] == str(path)
