@@ -33,6 +33,23 @@ def test_a_tiny_run_has_the_headline_metrics_of_its_training(tiny_run):
         assert metrics[f"test/err_given{n}"] == pytest.approx(returned[f"test/err_given{n}"])
 
 
+def test_the_best_of_a_resumed_run_takes_each_epochs_last_value(tmp_path):
+    """A run killed after logging epoch 1 but before checkpointing it trains epoch 1 again on
+    resume: both values are in its history, and the first try's weights are gone, so its
+    value must not be the run's best (a sweep's objective is that best)."""
+    from types import SimpleNamespace
+
+    from tvae.run_summary import log_headline_metrics
+
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    run_id = client.create_run(client.create_experiment("e")).info.run_id
+    for step, value, ms in ((0, 5.0, 1000), (1, 1.0, 2000), (1, 3.0, 3000), (2, 4.0, 4000)):
+        client.log_metric(run_id, "val/loss", value, timestamp=ms, step=step)
+    record = SimpleNamespace(logger=SimpleNamespace(experiment=client), run_id=run_id)
+    assert log_headline_metrics(record) == {"best/val/loss": 3.0}
+    assert client.get_run(run_id).data.metrics["best/val/loss"] == 3.0
+
+
 def test_a_tiny_run_has_the_short_params(tiny_run):
     _, run = _run(tiny_run["root"])
     short = {k: v for k, v in run.data.params.items() if k in SUMMARY_PARAMS}

@@ -7,7 +7,8 @@ parallel-coordinates view without searching:
 
 - params (`SUMMARY_PARAMS`): model kind, network sizes, data set, training flights and
   augmentation rates;
-- metrics: `best/<m>` for each of `BEST_OF`, the lowest value any epoch reached (the test
+- metrics: `best/<m>` for each of `BEST_OF`, the lowest value any epoch reached (an epoch
+  trained again after a kill: its last value) (the test
   errors `test/err_given{n}` and the evaluation's `eval/*` are already run-level metrics).
 """
 
@@ -70,15 +71,18 @@ def log_summary_params(record: RunRecord, model: ForecastModule, datamodule: Any
 
 def log_headline_metrics(record: RunRecord) -> dict[str, float]:
     """`best/<m>` for each metric of `BEST_OF` that the run has logged, from its whole history
-    (a resumed run's earlier epochs included); returns what was logged."""
+    (a resumed run's earlier epochs included), the last value logged at each step: a run
+    killed after logging an epoch but before checkpointing it trains that epoch again on
+    resume, and the weights of the first try are gone. Returns what was logged."""
     if record.logger is None:
         return {}
     client = record.logger.experiment
     best = {}
     for name in BEST_OF:
-        history = client.get_metric_history(record.run_id, name)
-        if history:
-            best[f"best/{name}"] = min(m.value for m in history)
+        latest = {m.step: m.value for m in sorted(
+            client.get_metric_history(record.run_id, name), key=lambda m: m.timestamp)}
+        if latest:
+            best[f"best/{name}"] = min(latest.values())
     for key, value in best.items():
         client.log_metric(record.run_id, key, value)
     return best
