@@ -353,8 +353,10 @@ def test_a_moved_state_is_read_in_the_new_folder_only_for_its_own_best_checkpoin
                    new / "best.ckpt")
 
     assert _as_of_folder(state, old, new) is state  # no best.ckpt in the new folder
-    best_file(str(old / "best.ckpt"), 0.7)  # another run's best.ckpt there
+    best_file(str(old / "best.ckpt"), 0.7)  # a worse best.ckpt there: another run's
     assert _as_of_folder(state, old, new) is state
+    best_file(str(old / "best.ckpt"), 0.3)  # a better one: written after the state (killed
+    assert _as_of_folder(state, old, new)["dirpath"] == str(new)  # before last.ckpt), moved
     best_file(str(old / "best.ckpt"), 0.5)  # the state's own best, moved
     moved = _as_of_folder(state, old, new)
     assert moved["dirpath"] == str(new) and moved["best_model_path"] == str(new / "best.ckpt")
@@ -490,3 +492,29 @@ def test_a_state_of_another_folder_names_no_best_checkpoint_of_this_run(tmp_path
     same = BestAndLastCheckpoint(dirpath=str(old), filename="best", monitor="val/loss")
     same.load_state_dict(state)  # its own folder: everything restored
     assert same.best_model_path == str(old / "best.ckpt") and float(same.best_model_score) == 0.5
+    ancient = BestAndLastCheckpoint(dirpath=str(old), filename="best", monitor="val/loss")
+    ancient.load_state_dict({k: v for k, v in state.items() if k != "dirpath"})  # as Lightning
+    assert ancient.best_model_path == str(old / "best.ckpt")  # reads it: of this folder
+
+
+def test_a_moved_folder_killed_between_its_best_and_last_keeps_the_newer_best(tmp_path):
+    """Moved, and killed between best.ckpt and last.ckpt: the better best.ckpt in the new
+    folder is the state's own newer one, its score the best so far (the state had been left
+    of the old folder, and Lightning dropped the score: the next epoch replaced best.ckpt)."""
+    from tvae.checkpointing import BestAndLastCheckpoint
+
+    old, new = tmp_path / "old", tmp_path / "new"
+    new.mkdir()
+    torch.save({"mlflow_run_id": "run-a", "callbacks": {"ModelCheckpoint{}": {
+        "best_model_path": str(old / "best.ckpt"), "best_model_score": torch.tensor(0.3)}}},
+        new / "best.ckpt")
+    state = {"dirpath": str(old), "best_model_path": str(old / "best.ckpt"),
+             "best_model_score": torch.tensor(0.5), "last_model_path": str(old / "last.ckpt"),
+             "kth_best_model_path": str(old / "best.ckpt"), "kth_value": torch.tensor(0.5),
+             "best_k_models": {str(old / "best.ckpt"): torch.tensor(0.5)}, "monitor": "val/loss"}
+    callback = BestAndLastCheckpoint(dirpath=str(new), filename="best", monitor="val/loss")
+    callback.resumed_run = "run-a"
+    callback.load_state_dict(state)
+    assert callback.best_model_path == str(new / "best.ckpt")
+    assert float(callback.best_model_score) == pytest.approx(0.3)
+    assert callback.last_model_path == str(new / "last.ckpt")

@@ -48,6 +48,11 @@ def test_the_best_of_a_resumed_run_takes_each_epochs_last_value(tmp_path):
     record = SimpleNamespace(logger=SimpleNamespace(experiment=client), run_id=run_id)
     assert log_headline_metrics(record) == {"best/val/loss": 3.0}
     assert client.get_run(run_id).data.metrics["best/val/loss"] == 3.0
+    # killed between writing the first try's best.ckpt and its last.ckpt: that checkpoint, of
+    # score 1.0, is the run's best (its weights exist), whatever the re-run epoch scored
+    assert log_headline_metrics(record, {"best/val/loss": 1.0, "best/other": 7.0}) == {
+        "best/val/loss": 1.0}
+    assert client.get_run(run_id).data.metrics["best/val/loss"] == 1.0
 
 
 def test_a_tiny_run_has_the_short_params(tiny_run):

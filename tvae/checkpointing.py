@@ -100,14 +100,15 @@ class BestAndLastCheckpoint(ModelCheckpoint):
           resumes from a last.ckpt whose state names an older best score, and a re-run epoch
           worse than the best on disk would replace it. Where the best checkpoint in this
           callback's folder holds a better score (of the resumed MLflow run, where known),
-          that score is the best so far.
+          that score is the best so far (with a fixed best filename, as configured: a
+          templated one names each new best file otherwise).
         A state still of another folder keeps no best path either (Lightning keeps that one):
         the file there is not this run's, and would be tagged and uploaded as its best."""
-        old = state_dict.get("dirpath")
+        old = state_dict.get("dirpath", self.dirpath)  # (Lightning reads none as this one)
         if old is not None and self.dirpath is not None and old != self.dirpath:
             state_dict = _as_of_folder(state_dict, Path(old), Path(self.dirpath),
-                                       self.resumed_run)
-        if state_dict.get("dirpath") == self.dirpath:
+                                       self.resumed_run, self.mode)
+        if state_dict.get("dirpath", self.dirpath) == self.dirpath:
             state_dict = _with_newer_best(state_dict, self.resumed_run, self.mode)
         elif self.dirpath is not None:
             state_dict = {**state_dict, "best_model_path": ""}
@@ -131,11 +132,11 @@ class BestAndLastCheckpoint(ModelCheckpoint):
 
 
 def _as_of_folder(state: dict[str, Any], old: Path, new: Path,
-                  run_id: str | None = None) -> dict[str, Any]:
+                  run_id: str | None = None, mode: str = "min") -> dict[str, Any]:
     """ModelCheckpoint's `state` with the files it names in folder `old` named in `new`; the
     state unchanged unless its best checkpoint was in `old` and `new` holds that file (the
-    same best score in it, and written by MLflow run `run_id` where that is known: not
-    another run's best.ckpt)."""
+    same best score in it, or a better one: written after the state, see `_with_newer_best`;
+    and written by MLflow run `run_id` where that is known: not another run's best.ckpt)."""
     def moved(path: str | None) -> str | None:
         return str(new / Path(path).name) if path and Path(path).parent == old else path
 
@@ -143,7 +144,9 @@ def _as_of_folder(state: dict[str, Any], old: Path, new: Path,
     if not best or Path(best).parent != old:
         return state
     saved = _saved_best(new / Path(best).name, run_id)
-    if saved is None or not _same(saved, state.get("best_model_score")):
+    score = state.get("best_model_score")
+    if saved is None or not (_same(saved, score) or
+                             (score is not None and _better(saved, score, mode))):
         return state
     return {**state, "dirpath": str(new), "best_model_path": moved(best),
             "last_model_path": moved(state.get("last_model_path")),

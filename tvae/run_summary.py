@@ -14,7 +14,7 @@ parallel-coordinates view without searching:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -69,11 +69,15 @@ def log_summary_params(record: RunRecord, model: ForecastModule, datamodule: Any
     record.logger.experiment.log_batch(record.run_id, params=params)
 
 
-def log_headline_metrics(record: RunRecord) -> dict[str, float]:
+def log_headline_metrics(record: RunRecord,
+                         checkpointed: Mapping[str, float] | None = None) -> dict[str, float]:
     """`best/<m>` for each metric of `BEST_OF` that the run has logged, from its whole history
     (a resumed run's earlier epochs included), the last value logged at each step: a run
     killed after logging an epoch but before checkpointing it trains that epoch again on
-    resume, and the weights of the first try are gone. Returns what was logged."""
+    resume, and the weights of the first try are gone. `checkpointed`: the best checkpoint's
+    own score of its monitored metric (`{"best/val/loss": ...}`), taken as it is: that
+    checkpoint may be a first try's (killed between writing it and last.ckpt), and it is what
+    the run's best is. Returns what was logged."""
     if record.logger is None:
         return {}
     client = record.logger.experiment
@@ -83,6 +87,7 @@ def log_headline_metrics(record: RunRecord) -> dict[str, float]:
             client.get_metric_history(record.run_id, name), key=lambda m: m.timestamp)}
         if latest:
             best[f"best/{name}"] = min(latest.values())
+    best.update({k: v for k, v in (checkpointed or {}).items() if k in best})
     for key, value in best.items():
         client.log_metric(record.run_id, key, value)
     return best

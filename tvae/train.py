@@ -124,8 +124,9 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
             if ckpt_cb is not None:
                 _save_fitted(trainer, ckpt_cb)
         metrics = _floats(trainer.callback_metrics)
-        if ckpt_cb is not None and ckpt_cb.best_model_score is not None:
-            metrics[f"best/{ckpt_cb.monitor}"] = float(ckpt_cb.best_model_score)
+        checkpointed = {} if ckpt_cb is None or ckpt_cb.best_model_score is None else \
+            {f"best/{ckpt_cb.monitor}": float(ckpt_cb.best_model_score)}
+        metrics.update(checkpointed)
         best = ckpt_cb.best_model_path if ckpt_cb is not None else ""
         for step, fit in (("anchor", _anchor), ("calibration", _calibrate)):
             if (cfg.get(step) or {}).get("enabled"):
@@ -136,7 +137,7 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
             metrics.update(_floats(test_metrics[0] if test_metrics else {}))
             if best and record.logger is not None and cfg.get("plot_flights", 1) > 0:
                 _log_prediction_figure(record, best, datamodule, cfg)
-        metrics.update(log_headline_metrics(record))  # best/val/*, as in the run
+        metrics.update(log_headline_metrics(record, checkpointed))  # best/val/*, as in the run
         result = TrainingResult(metrics, record.run_id,
                                 str(Path(best).resolve()) if best else None)
     except BaseException as exc:  # also Ctrl-C and SIGTERM: the run gets its true status
