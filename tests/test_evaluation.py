@@ -170,10 +170,15 @@ def test_bad_compare_settings_are_refused_before_any_model_runs(make_cfg, tmp_pa
         compare(make_cfg(*base, "robustness=[[1,0]]", config_name="compare"))
 
 
-@pytest.mark.parametrize("text", ["{not json", '{"a": {"kind": "tvae"}}', "[1, 2]"])
+@pytest.mark.parametrize("text", ["{not json", '{"a": {"kind": "tvae"}}', "[1, 2]",
+                                  "without latency_ms"])
 def test_a_saved_result_that_is_not_one_is_named(make_cfg, tmp_path, text):
     """A malformed results file had ended in json's or a KeyError's traceback."""
     bad = tmp_path / "results.json"
+    if text == "without latency_ms":  # a whole result but for one key the table reads
+        from tvae.eval import RESULT_KEYS
+
+        text = json.dumps({"a": {k: {} for k in RESULT_KEYS if k != "latency_ms"}})
     bad.write_text(text)
     cfg = make_cfg(f"+results.a={bad}", *_eval_overrides(tmp_path), config_name="compare")
     with pytest.raises(ValueError, match=rf"results\.a={re.escape(str(bad))} is not a "
@@ -187,8 +192,8 @@ def test_a_model_is_not_scored_on_data_of_another_grid(tiny_run, make_cfg, tmp_p
     for override in ("data.rate_hz=100", "data.horizon=0.9"):
         for cfg in (make_cfg(f"ckpt={tiny_run['ckpt']}", *_eval_overrides(tmp_path), override,
                              config_name="eval"),
-                    make_cfg(f"+models.a={tiny_run['ckpt']}", *_eval_overrides(tmp_path),
-                             override, config_name="compare")):
+                    make_cfg(f"+models.a={tiny_run['ckpt']}", f"+models.b={tiny_run['ckpt']}",
+                             *_eval_overrides(tmp_path), override, config_name="compare")):
             with pytest.raises(ValueError, match=r"the data \(\d+ steps of .* s, D = 3\) is "
                                                  r"not the model's \(\d+ steps of"):
                 (evaluate if cfg.get("ckpt") else compare)(cfg)

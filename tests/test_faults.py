@@ -69,7 +69,8 @@ def test_a_killed_run_is_marked_killed_and_resumes_in_place_keeping_its_best(mak
     assert runs.find_stale(client, older_than_s=3600) == []  # it beat just now
     uri = f"sqlite:///{tmp_path}/mlruns/mlflow.db"
     assert runs.main(["stale", "--older-than", "0", "--tracking-uri", uri]) == 0
-    assert run_id in capsys.readouterr().out
+    out, err = capsys.readouterr()
+    assert run_id in out and "with --older-than 0 a live run may be listed" in err
     assert client.get_run(run_id).info.status == "RUNNING"  # listing alone changes nothing
     assert runs.main(["stale", "--older-than", "0", "--mark", "--tracking-uri", uri]) == 0
     killed = client.get_run(run_id).info
@@ -455,18 +456,21 @@ def test_a_newer_best_checkpoint_is_taken_only_when_it_is_better_and_of_the_same
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--older-than", "-5"], r"--older-than must be a number of seconds >= 0, got -5\.0"),
-    (["--older-than", "nan"], r"--older-than must be a number of seconds >= 0, got nan"),
+    (["--older-than", "-5"], r"--older-than must be a finite number of seconds >= 0, got -5"),
+    (["--older-than", "inf"], r"--older-than must be a finite number of seconds >= 0, got inf"),
     (["--tracking-uri", "http://127.0.0.1:1"],
      r"the MLflow store http://127.0.0.1:1 cannot be read: .*Connection refused"),
+    (["--tracking-uri", "sqlite:///{tmp}/text.db"],
+     r"the MLflow store sqlite:///.*text.db cannot be read: .*file is not a database"),
 ])
-def test_the_stale_runs_command_names_a_bad_setting_or_store_in_one_line(argv, message,
-                                                                        capsys, monkeypatch):
+def test_the_stale_runs_command_names_a_bad_setting_or_store_in_one_line(argv, message, capsys,
+                                                                        monkeypatch, tmp_path):
     """A negative age would call every live run stale (and --mark kill it); a store that
-    cannot be reached had ended in MLflow's traceback."""
+    cannot be reached, or a file that is no database, had ended in a traceback."""
     monkeypatch.setenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+    (tmp_path / "text.db").write_text("not a database\n")
     with pytest.raises(SystemExit) as stopped:
-        runs.main(["stale", *argv])
+        runs.main(["stale", *(a.format(tmp=tmp_path) for a in argv)])
     assert stopped.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert re.fullmatch(rf"python -m tvae\.runs: error: {message}.*", err[-1])

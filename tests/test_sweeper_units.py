@@ -436,6 +436,41 @@ def test_a_stale_trial_whose_run_is_in_another_store_is_still_queued_again(tmp_p
     assert dead.state == TrialState.FAIL and retry.state == TrialState.WAITING
 
 
+def test_workers_racing_to_create_the_schema_retry_and_other_errors_are_named(monkeypatch):
+    """Workers starting together on a new database server collide on the schema: a unique
+    row (IntegrityError) or a table (PostgreSQL's "already exists", a ProgrammingError) made
+    meanwhile by another is retried; any other error is one line, at once."""
+    import sqlalchemy.exc
+
+    import tvae.sweeps as sweeps
+
+    def opening(*errors):
+        calls = []
+
+        def storage(*args, **kwargs):
+            calls.append(1)
+            if len(calls) <= len(errors):
+                raise errors[len(calls) - 1]
+            return "opened"
+        return storage, calls
+
+    race = [sqlalchemy.exc.IntegrityError("insert", {}, Exception("duplicate key")),
+            sqlalchemy.exc.ProgrammingError("create", {}, Exception('relation "studies" '
+                                                                    "already exists"))]
+    monkeypatch.setattr(sweeps.time, "sleep", lambda s: None)
+    storage, calls = opening(*race)
+    monkeypatch.setattr(sweeps, "RDBStorage", storage)
+    assert StudyConfig("s", "postgresql://x@h/db").open_storage() == "opened" and len(calls) == 3
+    denied = sqlalchemy.exc.ProgrammingError("create", {}, Exception("permission denied"))
+    for errors, tries in (([denied], 1), (race * 5, sweeps.SCHEMA_ATTEMPTS)):
+        storage, calls = opening(*errors)
+        monkeypatch.setattr(sweeps, "RDBStorage", storage)
+        with pytest.raises(ValueError, match=r"study storage 'postgresql://x@h/db' "
+                                             r"\(hydra.sweeper.storage\) cannot be opened"):
+            StudyConfig("s", "postgresql://x@h/db").open_storage()
+        assert len(calls) == tries
+
+
 @pytest.mark.parametrize("url", ["sqlit:///x.db", "postgres://nobody@localhost/x",
                                  "sqlite:///{tmp}/text.db", "mysql://nobody@localhost/x"])
 def test_a_storage_that_cannot_be_opened_is_named(url, tmp_path):

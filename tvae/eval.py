@@ -302,10 +302,12 @@ def compare(cfg: DictConfig) -> dict[str, dict]:
     results = {name: _saved_result(path, name) for name, path in saved.items()}
     if models:
         test = _flights(cfg)
-        for name, ref in models.items():
+        predictors = {}
+        for name, ref in models.items():  # every model checked before any is scored
             ckpt, run_id = resolve_model(ref, cfg.tracking_uri)
-            predictor = load_predictor(ckpt)
-            _check_scorable(predictor, ckpt, run_id, cfg, test)
+            predictors[name] = (ckpt, load_predictor(ckpt))
+            _check_scorable(predictors[name][1], ckpt, run_id, cfg, test)
+        for name, (ckpt, predictor) in predictors.items():
             log.info("evaluating %s (%s)", name, ckpt)
             results[name] = evaluate_predictor(predictor, test.flights, cfg, test.ids)
     out = Path(cfg.output_dir)
@@ -327,9 +329,9 @@ def compare(cfg: DictConfig) -> dict[str, dict]:
 
 
 # what a saved result must hold for the table, the figures and the ratios (`summarise`)
-RESULT_KEYS = frozenset({"n_flights", "error_mean", "error_end", "loglik_mean", "energy_mean",
-                         "coverage", "ci", "calibration", "horizon", "vs_given", "flights",
-                         "dt"})
+RESULT_KEYS = frozenset({"n_given", "n_flights", "error_mean", "error_end", "loglik_mean",
+                         "energy_mean", "coverage", "ci", "calibration", "latency_ms",
+                         "horizon", "vs_given", "flights", "dt"})
 
 
 def _saved_result(path: str, name: str) -> dict[str, Any]:

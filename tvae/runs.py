@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -91,24 +92,35 @@ def main(argv: Sequence[str] | None = None) -> int:
                        help="MLflow store (default: tvae-train's, under the project root)")
     args = parser.parse_args(argv)
     if not math.isfinite(args.older_than) or args.older_than < 0:
-        parser.error(f"--older-than must be a number of seconds >= 0, got {args.older_than}")
+        parser.error(f"--older-than must be a finite number of seconds >= 0, got "
+                     f"{args.older_than}")
+    if args.older_than < 2 * HEARTBEAT_S:
+        print(f"note: live runs refresh their heartbeat every {HEARTBEAT_S:.0f} s: with "
+              f"--older-than {args.older_than:g} a live run may be listed"
+              + (" and marked KILLED" if args.mark else ""), file=sys.stderr)
 
     uri = args.tracking_uri or default_tracking_uri()
     if uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).is_file():
         print(f"no MLflow store at {uri}: no runs")  # and none created by asking
         return 0
-    client = MlflowClient(uri)
+    import sqlalchemy.exc
+
     now = time.time()
     try:
+        client = MlflowClient(uri)
         runs = find_stale(client, args.older_than, now)
-        for run in runs:
-            print(f"{run.run_id}  {run.experiment}/{run.name}  silent for "
-                  f"{now - run.last_seen:.0f} s")
-        if args.mark:
-            mark_killed(client, runs)
-    except MlflowException as exc:
+    except (MlflowException, sqlalchemy.exc.SQLAlchemyError) as exc:
         parser.exit(2, f"{parser.prog}: error: the MLflow store {uri} cannot be read: "
                        f"{str(exc).strip().splitlines()[0]}\n")
+    for run in runs:
+        print(f"{run.run_id}  {run.experiment}/{run.name}  silent for {now - run.last_seen:.0f} s")
+    if args.mark:
+        try:
+            mark_killed(client, runs)
+        except (MlflowException, sqlalchemy.exc.SQLAlchemyError) as exc:
+            parser.exit(2, f"{parser.prog}: error: the MLflow store {uri} took not every mark "
+                           f"(those before the failure are made; run it again): "
+                           f"{str(exc).strip().splitlines()[0]}\n")
     verb = "marked KILLED" if args.mark else "stale (--mark marks them KILLED)"
     print(f"{len(runs)} run(s) {verb}")
     return 0

@@ -96,12 +96,15 @@ class StudyConfig:
                     return RDBStorage(self.storage, heartbeat_interval=self.heartbeat_interval,
                                       grace_period=self.grace_period,
                                       heartbeat_stale_trial_callback=stale)
-            except sqlalchemy.exc.IntegrityError:  # another worker created it meanwhile
-                attempts -= 1
-                if not attempts:
-                    raise
-                time.sleep(0.2 + random.random())
             except storage_errors() as exc:
+                # another worker created the schema meanwhile: a unique row or table again
+                race = isinstance(exc, sqlalchemy.exc.IntegrityError) or (
+                    isinstance(exc, sqlalchemy.exc.ProgrammingError)
+                    and "already exists" in str(exc))
+                attempts -= 1
+                if race and attempts:
+                    time.sleep(0.2 + random.random())
+                    continue
                 message = str(exc).strip().splitlines()[0]
                 raise SweepError(f"study storage {self.storage!r} (hydra.sweeper.storage) "
                                  f"cannot be opened: {message}") from None
