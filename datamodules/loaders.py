@@ -8,7 +8,9 @@ repaired and counted in the load's `LoadReport` (one warning lists the repairs):
 - empty or non-finite time cells → the row is dropped (counted);
 - time stamps out of order inside a flight → the flight is sorted by time (counted);
 - repeated time stamps → kept; they are averaged where they land on one grid step (counted);
-- flights with fewer than `min_observations` usable observations → dropped (counted).
+- flights with fewer than `min_observations` usable observations → dropped (counted);
+- a flight whose rows alternate between two tracks (two flights interleaved under one id)
+  → error naming it.
 A UTF-8 byte-order mark is skipped. Times are read in `time_unit` and returned in seconds, each
 flight from 0; `LoadReport.check_rate` catches times in another unit by their median step.
 """
@@ -38,6 +40,10 @@ TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 # How far the median time step may be from the grid step 1 / rate_hz, as a factor either way:
 # a 1 kHz recording on a 100 Hz grid is fine, times in the wrong unit are off by 1000 or more.
 RATE_TOLERANCE = 10.0
+# A flight's median move from one row to the next over its median move over two rows, above
+# which its rows alternate between two tracks (`_check_one_track`): about 0.5 on a smooth path,
+# about 1 where noise dominates (a ball at rest), far above for two interleaved flights
+INTERLEAVED = 5.0
 # what a header read as one column holds when the file is separated by something else
 _OTHER_DELIMITERS = (";", "\t", "|", " ")
 
@@ -152,6 +158,7 @@ def load_flights(
     for flight_id, (times, pos) in zip(ids, raw, strict=True):
         flight = _clean(times, pos, scale, min_observations, report)
         if flight is not None:
+            _check_one_track(path, flight_id, flight)
             flights.append(flight)
             kept.append(flight_id)
             report.rows_kept += len(flight.times)
@@ -369,6 +376,24 @@ def _clean(
     report.repairs.update(found)
     report.flights_repaired += bool(found)
     return Flight((times - times[0]) * scale, pos)
+
+
+def _check_one_track(path: Path, flight_id: str, flight: Flight) -> None:
+    """A ValueError where a flight's rows, in time order, alternate between two tracks: the
+    rows of two flights under one id, interleaved (repeated time stamps would average them,
+    other times zigzag between them). A ball's path is smooth: from one row to the next it
+    moves about half as far as over two rows, or noise-sized both; two interleaved flights
+    move far from one row to the next and little over two."""
+    pos = flight.positions[np.isfinite(flight.positions).all(axis=1)]
+    if len(pos) < 8:
+        return
+    one = float(np.median(np.linalg.norm(pos[1:] - pos[:-1], axis=1)))
+    two = float(np.median(np.linalg.norm(pos[2:] - pos[:-2], axis=1)))
+    if one > INTERLEAVED * two:
+        raise ValueError(f"{path}: flight {flight_id!r} alternates between two tracks: in time "
+                         f"order its positions move {one:.3g} m from one row to the next "
+                         f"(median) but {two:.3g} m over two rows; rows of two flights under "
+                         f"one id, interleaved? Give each flight its own id")
 
 
 def save_legacy_npz(path: str | Path, flights: Sequence[Flight]) -> None:
