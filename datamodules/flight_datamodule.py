@@ -371,7 +371,7 @@ class RealDataModule(FlightDataModule):
         if self.outlier_mad is not None:
             train_val, test, fence = self._remove_outliers(train_val, test)
             summary.update(outliers=fence["train_val"] + fence["test"], outlier_fence=fence)
-            train_val, test = (self._keep_observed(part, summary) for part in (train_val, test))
+            train_val, test = self._keep_observed([train_val, test], summary)
         self.ids = {"train_val": [i for i, _ in train_val], "test": [i for i, _ in test]}
         self._summary = summary
         log.info("%s", _describe(summary))
@@ -397,26 +397,27 @@ class RealDataModule(FlightDataModule):
                                  "high": _json_bounds(fence.high), "train_val": n_train_val,
                                  "test": n_test}
 
-    def _keep_observed(self, flights: list[tuple[str, Flight]],
-                       summary: dict) -> list[tuple[str, Flight]]:
-        """The (id, flight) pairs left with min_observations observations by the fence; the
-        others are dropped and counted in `summary`, as the loader drops flights with too few
-        (a flight of gross outliers only had been kept with none)."""
+    def _keep_observed(self, parts: list[list[tuple[str, Flight]]],
+                       summary: dict) -> list[list[tuple[str, Flight]]]:
+        """Each list of (id, flight) pairs without the flights that the fence left with fewer
+        than min_observations observations, dropped and counted in `summary` as the loader
+        drops flights with too few (a flight of gross outliers only had been kept with none)."""
         need = self.read_args["min_observations"]
-        kept = [(i, f) for i, f in flights if np.isfinite(f.positions).all(1).sum() >= need]
-        if len(kept) < len(flights):
-            ids = {i for i, _ in kept}
-            gone = [(i, f) for i, f in flights if i not in ids]
+
+        def enough(f: Flight) -> bool:
+            return int(np.isfinite(f.positions).all(axis=1).sum()) >= need
+
+        gone = [(i, f) for part in parts for i, f in part if not enough(f)]
+        if gone:
             what = "flights with too few observations left by the outlier fence dropped"
-            summary["repairs"] = dict(sorted({**summary["repairs"], what: summary[
-                "repairs"].get(what, 0) + len(gone)}.items()))
+            summary["repairs"] = dict(sorted({**summary["repairs"], what: len(gone)}.items()))
             summary["flights_kept"] -= len(gone)
             summary["flights_dropped"] += len(gone)
             summary["rows_kept"] -= sum(len(f.times) for _, f in gone)
             warnings.warn(f"{self.path}: flights {[i for i, _ in gone]} dropped: fewer than "
                           f"min_observations={need} observations left inside the outlier "
                           f"fence", stacklevel=2)
-        return kept
+        return [[(i, f) for i, f in part if enough(f)] for part in parts]
 
     def split(self) -> dict[str, list[str]] | None:
         train_val = self.ids["train_val"]

@@ -143,10 +143,8 @@ def _as_of_folder(state: dict[str, Any], old: Path, new: Path,
     best = state.get("best_model_path")
     if not best or Path(best).parent != old:
         return state
-    saved = _saved_best(new / Path(best).name, run_id)
-    score = state.get("best_model_score")
-    if saved is None or not (_same(saved, score) or
-                             (score is not None and _better(saved, score, mode))):
+    saved, score = _saved_best(new / Path(best).name, run_id), state.get("best_model_score")
+    if saved is None or score is None or _better(score, saved, mode):  # (worse: not ours)
         return state
     return {**state, "dirpath": str(new), "best_model_path": moved(best),
             "last_model_path": moved(state.get("last_model_path")),
@@ -191,9 +189,3 @@ def _saved_best(path: Path, run_id: str | None) -> Any:
 def _better(a: Any, b: Any, mode: str) -> bool:
     """Score `a` strictly better than score `b` under ModelCheckpoint's `mode`."""
     return float(a) < float(b) if mode == "min" else float(a) > float(b)
-
-
-def _same(a: Any, b: Any) -> bool:
-    if a is None or b is None:
-        return a is b
-    return float(a) == float(b)
