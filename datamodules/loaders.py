@@ -9,8 +9,8 @@ repaired and counted in the load's `LoadReport` (one warning lists the repairs):
 - time stamps out of order inside a flight → the flight is sorted by time (counted);
 - repeated time stamps → kept; they are averaged where they land on one grid step (counted);
 - flights with fewer than `min_observations` usable observations → dropped (counted);
-- a flight whose rows alternate between two tracks (two flights interleaved under one id)
-  → error naming it.
+- a flight whose rows alternate between two tracks (two flights interleaved under one id?)
+  → a warning naming it.
 A UTF-8 byte-order mark is skipped. Times are read in `time_unit` and returned in seconds, each
 flight from 0; `LoadReport.check_rate` catches times in another unit by their median step.
 """
@@ -379,21 +379,22 @@ def _clean(
 
 
 def _check_one_track(path: Path, flight_id: str, flight: Flight) -> None:
-    """A ValueError where a flight's rows, in time order, alternate between two tracks: the
-    rows of two flights under one id, interleaved (repeated time stamps would average them,
+    """A warning where a flight's rows, in time order, alternate between two tracks, as the
+    rows of two flights interleaved under one id do (repeated time stamps would average them,
     other times zigzag between them). A ball's path is smooth: from one row to the next it
     moves about half as far as over two rows, or noise-sized both; two interleaved flights
-    move far from one row to the next and little over two."""
+    move far from one row to the next and little over two. A warning, not an error: a
+    trajectory may zigzag for real (something vibrating at the frame rate)."""
     pos = flight.positions[np.isfinite(flight.positions).all(axis=1)]
     if len(pos) < 8:
         return
     one = float(np.median(np.linalg.norm(pos[1:] - pos[:-1], axis=1)))
     two = float(np.median(np.linalg.norm(pos[2:] - pos[:-2], axis=1)))
     if one > INTERLEAVED * two:
-        raise ValueError(f"{path}: flight {flight_id!r} alternates between two tracks: in time "
-                         f"order its positions move {one:.3g} m from one row to the next "
-                         f"(median) but {two:.3g} m over two rows; rows of two flights under "
-                         f"one id, interleaved? Give each flight its own id")
+        warnings.warn(f"{path}: flight {flight_id!r} alternates between two tracks: in time "
+                      f"order its positions move {one:.3g} m from one row to the next (median) "
+                      f"but {two:.3g} m over two rows; rows of two flights under one id, "
+                      f"interleaved? Then give each flight its own id", stacklevel=3)
 
 
 def save_legacy_npz(path: str | Path, flights: Sequence[Flight]) -> None:

@@ -367,20 +367,22 @@ def test_loader_input_errors_name_the_problem(tmp_path):
 
 
 @pytest.mark.parametrize("offset", [0.0, 0.005])
-def test_two_flights_interleaved_under_one_id_are_an_error_naming_it(tmp_path, offset):
+def test_two_flights_interleaved_under_one_id_are_named_in_a_warning(tmp_path, offset):
     """Rows of two flights alternating under one id: with the same time stamps they had been
-    averaged into a flight half-way between the two, else sorted into a zigzag (counted as
-    repairs only)."""
+    averaged into a flight half-way between the two, else sorted into a zigzag, counted as
+    repairs only (a warning, not an error: a trajectory may zigzag for real)."""
     rows = "".join(f"f,{i * 0.01 + k * offset!r},{0.01 * i + 2 * k},{0.02 * i},{1 + k}\n"
                    for i in range(40) for k in range(2))
     path = _csv(tmp_path, _rows("g", 40) + rows)
-    with pytest.raises(ValueError, match=r"flight 'f' alternates between two tracks: .* "
+    with pytest.warns(UserWarning, match=r"flight 'f' alternates between two tracks: .* "
                                          r"rows of two flights under one id, interleaved\?"):
-        _quiet(load_flights, path)
+        load_flights(path)
     rng = np.random.default_rng(0)  # a ball at rest, noisy: no track to alternate between
     still = "".join(f"s,{i * 0.01!r},{x:.6f},{y:.6f},{1 + z:.6f}\n"
                     for i, (x, y, z) in enumerate(0.01 * rng.standard_normal((40, 3))))
-    flights, ids, _ = _quiet(load_flights, _csv(tmp_path, _rows("g", 40) + still, "still.csv"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning at all
+        flights, ids, _ = load_flights(_csv(tmp_path, _rows("g", 40) + still, "still.csv"))
     assert ids == ["g", "s"]
 
 
