@@ -16,7 +16,7 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from datamodules.flights import Flight, GridFlights, OutlierFence, position_stats
-from datamodules.loaders import load_flights, time_scale
+from datamodules.loaders import LoadReport, load_flights, time_scale
 from datamodules.simulator import BallSimulator
 from datamodules.windows import Augmentation, WindowSampler
 from tvae.forecaster import DataSpec
@@ -367,11 +367,12 @@ class RealDataModule(FlightDataModule):
             order = np.random.default_rng(self.seed + 104_729).permutation(len(train_val))
             n_keep = max(2, int(round(self.train_fraction * len(train_val))))
             train_val = [train_val[i] for i in sorted(order[:n_keep])]
-        summary = {**report.summary(), "rate_hz": self.rate_hz, "outliers": 0}
+        fenced = {"outliers": 0}
         if self.outlier_mad is not None:
             train_val, test, fence = self._remove_outliers(train_val, test)
-            summary.update(outliers=fence["train_val"] + fence["test"], outlier_fence=fence)
-            train_val, test = self._keep_observed([train_val, test], summary)
+            fenced = {"outliers": fence["train_val"] + fence["test"], "outlier_fence": fence}
+            train_val, test = self._keep_observed([train_val, test], report)
+        summary = {**report.summary(), "rate_hz": self.rate_hz, **fenced}
         self.ids = {"train_val": [i for i, _ in train_val], "test": [i for i, _ in test]}
         self._summary = summary
         log.info("%s", _describe(summary))
@@ -398,25 +399,21 @@ class RealDataModule(FlightDataModule):
                                  "test": n_test}
 
     def _keep_observed(self, parts: list[list[tuple[str, Flight]]],
-                       summary: dict) -> list[list[tuple[str, Flight]]]:
+                       report: LoadReport) -> list[list[tuple[str, Flight]]]:
         """Each list of (id, flight) pairs without the flights that the fence left with fewer
-        than min_observations observations, dropped and counted in `summary` as the loader
-        drops flights with too few (a flight of gross outliers only had been kept with none)."""
+        than min_observations observations, dropped from `report` as the loader drops flights
+        with too few (a flight of gross outliers only had been kept with none)."""
         need = self.read_args["min_observations"]
 
         def enough(f: Flight) -> bool:
             return int(np.isfinite(f.positions).all(axis=1).sum()) >= need
 
-        gone = [(i, f) for part in parts for i, f in part if not enough(f)]
+        gone = [i for part in parts for i, f in part if not enough(f)]
         if gone:
-            what = "flights with too few observations left by the outlier fence dropped"
-            summary["repairs"] = dict(sorted({**summary["repairs"], what: len(gone)}.items()))
-            summary["flights_kept"] -= len(gone)
-            summary["flights_dropped"] += len(gone)
-            summary["rows_kept"] -= sum(len(f.times) for _, f in gone)
-            warnings.warn(f"{self.path}: flights {[i for i, _ in gone]} dropped: fewer than "
-                          f"min_observations={need} observations left inside the outlier "
-                          f"fence", stacklevel=2)
+            report.drop(gone, "flights with too few observations left by the outlier fence "
+                              "dropped")
+            warnings.warn(f"{self.path}: flights {gone} dropped: fewer than min_observations="
+                          f"{need} observations left inside the outlier fence", stacklevel=2)
         return [[(i, f) for i, f in part if enough(f)] for part in parts]
 
     def split(self) -> dict[str, list[str]] | None:

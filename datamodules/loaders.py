@@ -62,16 +62,28 @@ class LoadReport:
     path: Path
     time_unit: str
     rows: int = 0
-    rows_kept: int = 0  # in the kept flights (missing positions included)
     flights_read: int = 0
-    flights_repaired: int = 0
     repairs: Counter[str] = field(default_factory=Counter)  # rows (or flights) per reason
-    durations: list[float] = field(default_factory=list)  # s, one per kept flight
-    median_step: float | None = None  # s, over the positive steps of the kept flights
+    # each kept flight's id → its rows (missing positions included) and duration in s
+    kept: dict[str, tuple[int, float]] = field(default_factory=dict)
+    repaired: set[str] = field(default_factory=set)  # ids of the kept flights with a repair
+    median_step: float | None = None  # s, over the positive steps of the flights as loaded
 
     @property
     def flights_kept(self) -> int:
-        return len(self.durations)
+        return len(self.kept)
+
+    def keep(self, flight_id: str, flight: Flight) -> None:
+        self.kept[flight_id] = (len(flight.times), float(flight.times[-1]))
+
+    def drop(self, flight_ids: Sequence[str], reason: str) -> None:
+        """Kept flights dropped afterwards (the outlier fence left them too few observations),
+        counted under `reason`."""
+        for i in flight_ids:
+            del self.kept[i]
+            self.repaired.discard(i)
+        if flight_ids:
+            self.repairs[reason] += len(flight_ids)
 
     def warn(self) -> None:
         """One warning with every repair, so that none goes unnoticed."""
@@ -102,15 +114,15 @@ class LoadReport:
 
     def summary(self) -> dict[str, Any]:
         """The report in plain types (for the log and the run's records)."""
-        durations = np.asarray(self.durations)
+        durations = np.array([d for _, d in self.kept.values()])
         return {
             "path": str(self.path),
             "time_unit": self.time_unit,
             "rows": self.rows,
-            "rows_kept": self.rows_kept,
+            "rows_kept": sum(n for n, _ in self.kept.values()),
             "flights_read": self.flights_read,
             "flights_kept": self.flights_kept,
-            "flights_repaired": self.flights_repaired,
+            "flights_repaired": len(self.repaired),
             "flights_dropped": self.flights_read - self.flights_kept,
             "repairs": dict(sorted(self.repairs.items())),
             "flight_duration_s": {
@@ -156,13 +168,12 @@ def load_flights(
     report.rows, report.flights_read = sum(len(t) for t, _ in raw), len(raw)
     flights, kept = [], []
     for flight_id, (times, pos) in zip(ids, raw, strict=True):
-        flight = _clean(times, pos, scale, min_observations, report)
+        flight = _clean(flight_id, times, pos, scale, min_observations, report)
         if flight is not None:
             _check_one_track(path, flight_id, flight)
             flights.append(flight)
             kept.append(flight_id)
-            report.rows_kept += len(flight.times)
-            report.durations.append(float(flight.times[-1]))
+            report.keep(flight_id, flight)
     report.warn()
     if not flights:
         raise ValueError(f"{path}: no usable flight (each needs >= {min_observations} "
@@ -348,7 +359,8 @@ def _read_legacy_npz(
 
 
 def _clean(
-    times: np.ndarray, pos: np.ndarray, scale: float, min_observations: int, report: LoadReport
+    flight_id: str, times: np.ndarray, pos: np.ndarray, scale: float, min_observations: int,
+    report: LoadReport,
 ) -> Flight | None:
     """One flight's rows repaired (and counted in `report`), times in seconds from its first
     (scaled after the subtraction, which keeps the precision of large epoch times), or None if
@@ -374,7 +386,8 @@ def _clean(
     if repeats:
         found["repeated time stamps (averaged on the grid)"] += repeats
     report.repairs.update(found)
-    report.flights_repaired += bool(found)
+    if found:
+        report.repaired.add(flight_id)
     return Flight((times - times[0]) * scale, pos)
 
 

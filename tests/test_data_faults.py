@@ -223,18 +223,22 @@ def test_a_gross_outlier_is_made_missing_and_kept_out_of_the_standardisation(tmp
 
 
 def test_a_flight_the_fence_leaves_too_few_observations_is_dropped_and_counted(tmp_path):
-    """A flight of gross outliers only had been kept, counted as kept, with no observation."""
-    path = _flights_csv(tmp_path, extra="".join(f"far,{i * 0.01!r},1e6,1e6,1e6\n"
-                                                for i in range(40)))
+    """A flight of gross outliers only had been kept, counted as kept, with no observation;
+    dropped, it had still counted as repaired (a repeated time stamp) and its duration (0.59 s,
+    the others' 0.39 s) in the statistics of the kept flights."""
+    path = _flights_csv(tmp_path, extra="".join(f"far,{max(i - 1, 0) * 0.01!r},1e6,1e6,1e6\n"
+                                                for i in range(61)))
     with pytest.warns(UserWarning, match=r"flights \['far'\] dropped: fewer than "
                                          r"min_observations=10 observations left inside"):
         dm = _dm(path)
         dm.setup()
     s = dm.load_summary()
     assert (s["flights_read"], s["flights_kept"], s["flights_dropped"]) == (11, 10, 1)
-    assert s["rows_kept"] == 400 and s["outliers"] == 40  # positions made missing
+    assert s["rows_kept"] == 400 and s["outliers"] == 61  # positions made missing
     assert s["repairs"] == {"flights with too few observations left by the outlier fence "
-                            "dropped": 1}
+                            "dropped": 1, "repeated time stamps (averaged on the grid)": 1}
+    assert s["flights_repaired"] == 0
+    assert s["flight_duration_s"] == pytest.approx({"min": 0.39, "median": 0.39, "max": 0.39})
     split = dm.split()
     assert "far" not in [*split["train"], *split["val"], *split["test"]]
     assert all(np.isfinite(f.positions).all(1).sum() >= 10
