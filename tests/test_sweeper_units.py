@@ -6,6 +6,7 @@ import re
 import signal
 import sys
 import time
+from pathlib import Path
 
 import mlflow
 import optuna
@@ -27,9 +28,12 @@ from hydra_plugins.tvae_sweeper.sweeper import (
     over_failure_budget,
 )
 from tvae.checkpoint import read_checkpoint
+from tvae.config import data_overrides
 from tvae.sweep_job import LAST_CHECKPOINT, SweepTrial, prediction_flops
 from tvae.sweeps import StudyConfig, experimental_ok, summary
 from tvae.sweeps import main as sweeps_main
+
+SEARCHPATH = f"hydra.searchpath=[file://{Path(__file__).resolve().parent}/conf]"
 
 
 def test_the_search_space_speaks_hydras_sweep_syntax():
@@ -150,6 +154,26 @@ def test_the_summary_counts_states_and_prints_the_pareto_front_with_runs_and_che
             "data.path=/d/f.csv +data.x=1 database=2 hydra.mode=RUN" in text)
     # scored on the data it trained on (another one's grid would be refused)
     assert "evaluate:   tvae-eval ckpt=/c/1.ckpt data=real data.path=/d/f.csv +data.x=1\n" in text
+
+
+@pytest.mark.parametrize("overrides", [
+    ["experiment=real_mpi", "debug=tiny", "data.seed=${sweep_trial}", "+sweep_trial=3",
+     "data.translation=[1,2,0]"],
+    ["debug=tiny", "data.horizon=0.5", "data.simulator.physics.bounce=[0.8,0.8,0.7]",
+     "~data.simulator.spin", "+data.simulator.extra='a b'"],
+    [SEARCHPATH, "data=sim_random"],
+])
+def test_a_jobs_data_overrides_give_tvae_eval_the_same_data(make_cfg, overrides):
+    """What an experiment= or debug= overlay sets is no command-line override of the job; a
+    sweep's `${sweep_trial}` seed means nothing to tvae-eval (its value does)."""
+    job = make_cfg(*overrides)
+    given = data_overrides(job, "eval")
+    assert given[0] == (SEARCHPATH if SEARCHPATH in overrides else "data=" + job.hydra.runtime
+                        .choices.data)
+    evaluated = make_cfg(*given, config_name="eval")
+    assert OmegaConf.to_container(evaluated.data, resolve=True) == \
+        OmegaConf.to_container(job.data, resolve=True)
+    assert not any("sweep_trial" in o for o in given)
 
 
 def test_the_summary_command_names_the_studies_when_one_is_unknown(tmp_path, capsys):

@@ -182,6 +182,15 @@ def test_a_killed_worker_a_rerun_with_pruning_and_the_retrain_command(
     cfg.paths.output_dir = logged["paths"]["output_dir"]  # where it writes is the run's own
     own = OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"])
     assert OmegaConf.to_container(own, resolve=True) == logged
+    # and its evaluate command composes tvae-eval's config with the data the trial trained on
+    # (debug=tiny's batch size included, which no command-line override names)
+    line = next(x for x in summary(optuna.load_study(study_name="hopeless", storage=storage))
+                .splitlines() if x.strip().startswith("evaluate:"))
+    command = shlex.split(line.split(":", 1)[1])
+    assert command[:2] == ["tvae-eval", f"ckpt={best.user_attrs['checkpoint']}"]
+    assert "data.batch_size=16" in command
+    evaluated = compose_config(tmp_path, command[2:], config_name="eval")
+    assert OmegaConf.to_container(evaluated.data, resolve=True) == logged["data"]
 
 
 def test_a_study_at_its_cap_retries_a_dead_workers_trial_instead_of_counting_it(

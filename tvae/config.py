@@ -89,3 +89,55 @@ def silence_benign_warnings() -> None:
     logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_NoTips())
     warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)")
     warnings.filterwarnings("ignore", message=r"Your `IterableDataset` has `__len__` defined")
+
+
+
+def data_overrides(cfg: DictConfig, config_name: str) -> list[str]:
+    """The overrides that give conf/<config_name>.yaml (e.g. tvae-eval's) the data config of
+    `cfg`, a job's composed config (Hydra's runtime config set): its search path, its data
+    group choice and each data key whose value differs from that group's, whether an
+    experiment= or debug= overlay, the command line or a sweep set it. Values are resolved
+    (`${sweep_trial}` means nothing to tvae-eval), except where both hold the same text."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.hydra_config import HydraConfig
+
+    hydra_cfg = HydraConfig.get()
+    searchpath = list(hydra_cfg.searchpath)
+    given = [f"hydra.searchpath={_override_value(searchpath)}"] if searchpath else []
+    given.append(f"data={hydra_cfg.runtime.choices['data']}")
+    if GlobalHydra.instance().is_initialized():  # in an app: its config sources
+        reference = compose(config_name, overrides=given).data
+    else:  # (a config composed and set outside an app)
+        with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+            reference = compose(config_name, overrides=given).data
+    ours, theirs = (_leaves(OmegaConf.to_container(c, resolve=True)) for c in (cfg.data, reference))
+    ours_raw, theirs_raw = (_leaves(OmegaConf.to_container(c)) for c in (cfg.data, reference))
+    for key, value in ours.items():
+        if key not in theirs:
+            given.append(f"+data.{key}={_override_value(value)}")
+        elif ours_raw.get(key) != theirs_raw.get(key) and value != theirs[key]:
+            given.append(f"data.{key}={_override_value(value)}")
+    return given + [f"~data.{key}" for key in theirs if key not in ours]
+
+
+def _leaves(node: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested dict's values by dotted key (lists and empty dicts are values)."""
+    out = {}
+    for key, value in node.items():
+        if isinstance(value, dict) and value:
+            out.update(_leaves(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _override_value(value: Any) -> str:
+    """A config value in Hydra's override grammar (lists and dicts nested)."""
+    from hydra_plugins.tvae_sweeper.space import element
+
+    if isinstance(value, list):
+        return "[" + ",".join(map(_override_value, value)) + "]"
+    if isinstance(value, dict):
+        return "{" + ",".join(f"{k}:{_override_value(v)}" for k, v in value.items()) + "}"
+    return element(value)
