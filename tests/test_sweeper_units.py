@@ -11,6 +11,8 @@ from pathlib import Path
 import mlflow
 import optuna
 import pytest
+from hydra.conf import ConfigSourceInfo
+from hydra.core.hydra_config import HydraConfig
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 from optuna.distributions import CategoricalDistribution, FloatDistribution, IntDistribution
@@ -28,7 +30,7 @@ from hydra_plugins.tvae_sweeper.sweeper import (
     over_failure_budget,
 )
 from tvae.checkpoint import read_checkpoint
-from tvae.config import data_overrides
+from tvae.config import data_arguments
 from tvae.sweep_job import LAST_CHECKPOINT, SweepTrial, prediction_flops
 from tvae.sweeps import StudyConfig, experimental_ok, summary
 from tvae.sweeps import main as sweeps_main
@@ -163,17 +165,29 @@ def test_the_summary_counts_states_and_prints_the_pareto_front_with_runs_and_che
      "~data.simulator.spin", "+data.simulator.extra='a b'"],
     [SEARCHPATH, "data=sim_random"],
 ])
-def test_a_jobs_data_overrides_give_tvae_eval_the_same_data(make_cfg, overrides):
+def test_a_jobs_data_arguments_give_tvae_eval_the_same_data(make_cfg, overrides):
     """What an experiment= or debug= overlay sets is no command-line override of the job; a
     sweep's `${sweep_trial}` seed means nothing to tvae-eval (its value does)."""
     job = make_cfg(*overrides)
-    given = data_overrides(job, "eval")
+    given = data_arguments(job, "eval")
     assert given[0] == (SEARCHPATH if SEARCHPATH in overrides else "data=" + job.hydra.runtime
                         .choices.data)
     evaluated = make_cfg(*given, config_name="eval")
     assert OmegaConf.to_container(evaluated.data, resolve=True) == \
         OmegaConf.to_container(job.data, resolve=True)
     assert not any("sweep_trial" in o for o in given)
+
+
+def test_a_jobs_config_folders_lead_its_data_arguments(make_cfg):
+    """`tvae-train --config-dir=<folder>`: a data config there needs the folder at tvae-eval."""
+    job = make_cfg("debug=tiny")
+    folder = str(Path(__file__).resolve().parent / "conf")
+    OmegaConf.set_readonly(job.hydra, False)
+    job.hydra.runtime.config_sources.append(
+        ConfigSourceInfo(path=folder, schema="file", provider="command-line"))
+    HydraConfig.instance().set_config(job)
+    assert data_arguments(job, "eval") == [f"--config-dir={folder}", "data=sim",
+                                           "data.batch_size=16", "data.windows_per_epoch=64"]
 
 
 def test_the_summary_command_names_the_studies_when_one_is_unknown(tmp_path, capsys):

@@ -92,12 +92,13 @@ def silence_benign_warnings() -> None:
 
 
 
-def data_overrides(cfg: DictConfig, config_name: str) -> list[str]:
-    """The overrides that give conf/<config_name>.yaml (e.g. tvae-eval's) the data config of
-    `cfg`, a job's composed config (Hydra's runtime config set): its search path, its data
-    group choice and each data key whose value differs from that group's, whether an
-    experiment= or debug= overlay, the command line or a sweep set it. Values are resolved
-    (`${sweep_trial}` means nothing to tvae-eval), except where both hold the same text."""
+def data_arguments(cfg: DictConfig, config_name: str) -> list[str]:
+    """The command-line arguments that give conf/<config_name>.yaml (e.g. tvae-eval's) the
+    data config of `cfg`, a job's composed config (Hydra's runtime config set): its config
+    folders and search path, its data group choice and each data key whose value differs from
+    that group's, whether an experiment= or debug= overlay, the command line or a sweep set it.
+    Values are resolved (`${sweep_trial}` means nothing to tvae-eval), except where both hold
+    the same text."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.hydra_config import HydraConfig
@@ -111,6 +112,8 @@ def data_overrides(cfg: DictConfig, config_name: str) -> list[str]:
     else:  # (a config composed and set outside an app)
         with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
             reference = compose(config_name, overrides=given).data
+    given[:0] = [f"--config-dir={source.path}" for source in hydra_cfg.runtime.config_sources
+                 if source.provider == "command-line"]
     ours, theirs = (_leaves(OmegaConf.to_container(c, resolve=True)) for c in (cfg.data, reference))
     ours_raw, theirs_raw = (_leaves(OmegaConf.to_container(c)) for c in (cfg.data, reference))
     for key, value in ours.items():

@@ -27,9 +27,9 @@ from optuna.trial import TrialState
 
 from hydra_plugins.tvae_sweeper.config import TvaeSweeperConf
 from tvae.checkpoint import read_checkpoint
-from tvae.config import data_overrides
+from tvae.config import data_arguments
 from tvae.heldout import SplitChangedError
-from tvae.sweeps import DATA_OVERRIDES, STATES, Heartbeat, StudyConfig, make_pruner
+from tvae.sweeps import DATA_ARGUMENTS, STATES, Heartbeat, StudyConfig, make_pruner
 
 log = logging.getLogger(__name__)
 LAST_CHECKPOINT = "last_checkpoint"  # the trial's user attribute: where its job's last.ckpt is
@@ -161,7 +161,7 @@ class SweepTrial:
                         "trial": self.number}
         resumed = self._resume_retry(cfg)
         trial = optuna.Trial(self.study, self.trial_id)
-        trial.set_user_attr(DATA_OVERRIDES, data_overrides(cfg, "eval"))
+        trial.set_user_attr(DATA_ARGUMENTS, data_arguments(cfg, "eval"))
         tracker = TrialCallback(trial, self.objectives[0] if len(self.objectives) == 1 else None)
         with Heartbeat(self.storage, self.heartbeat_interval) as heartbeat:
             heartbeat.add(self.trial_id)

@@ -39,7 +39,7 @@ SCHEMA_ATTEMPTS = 5  # workers starting together on a new database server
 # the summary's counts, in this order
 STATES = {TrialState.COMPLETE: "complete", TrialState.PRUNED: "pruned",
           TrialState.FAIL: "failed", TrialState.RUNNING: "running", TrialState.WAITING: "waiting"}
-DATA_OVERRIDES = "data_overrides"  # a trial's user attribute: tvae-eval's overrides for its data
+DATA_ARGUMENTS = "data_arguments"  # a trial's user attribute: tvae-eval's arguments for its data
 
 
 class SweepError(CompactHydraException, ValueError):
@@ -260,7 +260,7 @@ def _describe(trial: FrozenTrial, names: list[str]) -> list[str]:
              f"  checkpoint: {ckpt}",
              f"  retrain:    {retrain}"]
     if ckpt:  # (trials run before their jobs recorded their data: its command-line overrides)
-        data = trial.user_attrs.get(DATA_OVERRIDES) or [
+        data = trial.user_attrs.get(DATA_ARGUMENTS) or [
             o for o in trial.user_attrs.get("overrides") or []
             if o.lstrip("+~").split("=")[0].split(".")[0] == "data"]
         lines.append(f"  evaluate:   {shlex.join(['tvae-eval', f'ckpt={ckpt}', *data])}")
