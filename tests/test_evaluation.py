@@ -199,6 +199,21 @@ def test_a_model_is_not_scored_on_data_of_another_grid(tiny_run, make_cfg, tmp_p
                 (evaluate if cfg.get("ckpt") else compare)(cfg)
 
 
+def test_compare_checks_every_model_before_scoring_any(tiny_run, make_cfg, tmp_path,
+                                                       monkeypatch):
+    """A bad last model had been found only after the others' scoring (minutes each)."""
+    import tvae.eval
+
+    scored = []
+    monkeypatch.setattr(tvae.eval, "evaluate_predictor", lambda *a, **k: scored.append(a))
+    missing = tmp_path / "no_such.ckpt"
+    cfg = make_cfg(f"+models.a={tiny_run['ckpt']}", f"+models.b={missing}",
+                   *_eval_overrides(tmp_path), config_name="compare")
+    with pytest.raises((FileNotFoundError, ValueError), match=re.escape(str(missing))):
+        compare(cfg)
+    assert scored == []
+
+
 def test_given_past_the_models_horizon_is_an_error():
     p = _line_predictor()
     cfg = OmegaConf.create({"n_given": 5, "given": [5, p.n_steps], "n_samples": 4, "seed": 0,
