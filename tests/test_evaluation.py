@@ -127,6 +127,27 @@ def test_forecast_flights_and_curves_on_an_exact_model():
         ev.forecast_flights(p, _line_flights(), n_given=50, n_samples=4)
 
 
+@pytest.mark.parametrize("camera", ["dropped frames", "faster than the grid"])
+def test_the_horizon_end_and_the_curve_are_counted_in_time(make_cfg, camera):
+    """The n given observations need not fill the first n grid steps: with frames dropped
+    among them the horizon end had been NaN (its steps ahead taken as n_steps - n_given, which
+    no point reached), with a faster camera another window per flight, and the curve had cut
+    the points beyond n_steps - n_given steps ahead."""
+    p = _line_predictor()  # 50 grid steps of 0.01 s
+    cfg = make_cfg("ckpt=x", "n_given=10", "given=[10]", "latency_calls=1",
+                   "bootstrap.resamples=100", config_name="eval")
+    if camera == "dropped frames":  # the 10 given span steps 0..19; the future 20..49
+        times = np.delete(np.arange(50) * 0.01, range(3, 13))
+    else:  # 250 Hz: the last 10 grid steps (40..49) hold 24 frames (0.396 .. 0.488 s)
+        times = np.arange(123) * 0.004
+    flights = [(5.0 + times, x[:len(times)]) for _, x in _line_flights(3, steps=123)]
+    r = evaluate_predictor(p, flights, cfg)
+    assert r["flights"]["totals"]["error_end"]["count"] == [10 if camera == "dropped frames"
+                                                            else 24] * 3
+    assert np.isfinite(r["error_end"])
+    assert sum(r["horizon"]["count"]) == sum(r["flights"]["totals"]["error"]["count"])
+
+
 def test_evaluate_predictor_checks_the_data(make_cfg):
     cfg = make_cfg("ckpt=x", config_name="eval")
     p = _line_predictor()
@@ -183,6 +204,22 @@ def test_a_saved_result_that_is_not_one_is_named(make_cfg, tmp_path, text):
     cfg = make_cfg(f"+results.a={bad}", *_eval_overrides(tmp_path), config_name="compare")
     with pytest.raises(ValueError, match=rf"results\.a={re.escape(str(bad))} is not a "
                                          r"results\.json of tvae-eval or tvae-cv"):
+        compare(cfg)
+
+
+def test_results_given_different_numbers_of_observations_are_not_compared(make_cfg, tmp_path):
+    """One table labels every row with the first result's n_given: a model given 150
+    observations had stood beside one given 30 as if they had answered the same question."""
+    from tvae.eval import RESULT_KEYS
+
+    paths = []
+    for name, n in (("a", 30), ("b", 150)):
+        paths.append(tmp_path / f"{name}.json")
+        paths[-1].write_text(json.dumps({name: {**{k: {} for k in RESULT_KEYS}, "n_given": n}}))
+    cfg = make_cfg(*(f"+results.{p.stem}={p}" for p in paths), *_eval_overrides(tmp_path),
+                   config_name="compare")
+    with pytest.raises(ValueError, match=r"different numbers of observations \(n_given "
+                                         r"\{'a': 30, 'b': 150\}\)"):
         compare(cfg)
 
 

@@ -74,7 +74,7 @@ class FlightEvaluation:
     def concat(parts: list[FlightEvaluation]) -> FlightEvaluation:
         def join(scores: list[scoring.FlightScores]) -> scoring.FlightScores:
             return scoring.FlightScores(scores[0].n_given, *(
-                sum((getattr(x, f) for x in scores), []) for f in ("future", "energy", "crps")))
+                sum((getattr(x, f) for x in scores), []) for f in scoring.FlightScores.PER_FLIGHT))
 
         def curve_point(part: FlightEvaluation, n: int) -> scoring.FlightScores:
             # a fold whose flights are all too short for n scores none of them
@@ -134,8 +134,7 @@ def summarise(evaluation: FlightEvaluation, predictor: Predictor,
     (cfg.bootstrap), the curves, the calibration curve and the per-flight totals they come
     from (for pooling and paired comparisons), as plain numbers and lists (JSON-ready)."""
     n_given = evaluation.main.n_given
-    end = predictor.n_steps - n_given
-    totals = evaluation.main.totals(horizon_end=end, last_steps=END_STEPS)
+    totals = evaluation.main.totals(n_steps=predictor.n_steps, last_steps=END_STEPS)
     totals.update({f"error_given{n}": s.totals()["error"]
                    for n, s in evaluation.vs_given.items() if s.scored()})
     level, resamples = float(cfg.bootstrap.level), int(cfg.bootstrap.resamples)
@@ -150,7 +149,7 @@ def summarise(evaluation: FlightEvaluation, predictor: Predictor,
         return list(scoring.bootstrap_ci(*totals[name], level, resamples, cfg.seed))
 
     future = metrics.concat([f for f in evaluation.main.future if f is not None])
-    horizon = metrics.by_step(future, end)
+    horizon = metrics.by_step(future, int(future.step.max()))  # (steps ahead, in time)
     crps_names = [k for k in totals if k.startswith("crps_")]
     vs_given = [n for n in evaluation.vs_given if f"error_given{n}" in totals]
     levels = np.asarray(scoring.DEFAULT_LEVELS)
@@ -300,6 +299,12 @@ def compare(cfg: DictConfig) -> dict[str, dict]:
         raise ValueError("robustness needs models to run (+models.<name>=...), not saved "
                          "results")
     results = {name: _saved_result(path, name) for name, path in saved.items()}
+    given = {name: r["n_given"] for name, r in results.items()} | dict.fromkeys(models,
+                                                                                cfg.n_given)
+    if len(set(given.values())) > 1:
+        raise ValueError(f"the results were scored given different numbers of observations "
+                         f"(n_given {given}): one table compares models on one n_given; "
+                         f"set n_given or evaluate the saved ones again")
     if models:
         test = _flights(cfg)
         predictors = {}

@@ -11,7 +11,7 @@ import numpy as np
 
 from tvae import scoring
 
-END_STEPS = 10  # "end of the horizon": the last 10 steps ahead of the error-vs-horizon curve
+END_STEPS = 10  # "end of the horizon": the last 10 grid steps of the model's window
 
 
 def write_outputs(results: dict[str, dict], out_dir: Path) -> list[Path]:
@@ -70,7 +70,7 @@ def markdown_table(results: dict[str, dict], given: tuple[int, ...] = (10, 30, 5
     first = next(iter(results.values()))
     return "\n".join(lines) + (
         f"\n\n[low, high]: {first['ci']['level']:.0%} bootstrap interval over flights (BCa). err "
-        f"at horizon end: mean error over the last {END_STEPS} steps ahead, given "
+        f"at horizon end: mean error in the last {END_STEPS} grid steps of the window, given "
         f"{first['n_given']} observations; energy score: multivariate CRPS of a future "
         "measurement (samples + sensor noise), lower is better; nominal coverage 68.3 % / "
         "95.4 % (per-axis intervals of the predicted covariance + sensor noise).\n")

@@ -114,21 +114,25 @@ class FlightScores:
     future: list[FutureScores | None]
     energy: list[np.ndarray | None]  # (M_f,) per scored future point
     crps: list[np.ndarray | None]  # (M_f, D)
+    # (M_f,) the grid step of the model's window (0: the flight's first observation) of each
+    # scored point: where the horizon ends does not depend on dropped frames or the camera rate
+    window_step: list[np.ndarray | None]
+
+    PER_FLIGHT = ("future", "energy", "crps", "window_step")
 
     @staticmethod
     def empty(n_given: int, n_flights: int) -> FlightScores:
         """No flight scored (all too short for n_given)."""
-        return FlightScores(n_given, *([None] * n_flights for _ in range(3)))
+        return FlightScores(n_given, *([None] * n_flights for _ in FlightScores.PER_FLIGHT))
 
     def scored(self) -> list[int]:
         """Indices of the flights that were scored."""
         return [i for i, s in enumerate(self.future) if s is not None]
 
-    def totals(self, horizon_end: int | None = None,
-               last_steps: int = 10) -> dict[str, Totals]:
+    def totals(self, n_steps: int | None = None, last_steps: int = 10) -> dict[str, Totals]:
         """Per-flight totals of every score (flights not scored count 0): error, loglik,
-        energy, crps_<axis>, the coverage indicators, and with `horizon_end` (the last step
-        ahead) the error over the last `last_steps` steps ahead (error_end)."""
+        energy, crps_<axis>, the coverage indicators, and with `n_steps` (the model's window)
+        the error over its last `last_steps` grid steps (error_end)."""
         out: dict[str, Totals] = {}
 
         def add(name: str, per_flight: Sequence[np.ndarray | None]) -> None:
@@ -149,8 +153,9 @@ class FlightScores:
         for k in (1, 2):
             add(f"axis_{k}sigma", each(lambda s, k=k: np.abs(s.z) <= k))
             add(f"ball_{k}sigma", each(lambda s, k=k: s.mahalanobis2 <= k * k))
-        if horizon_end is not None:
-            add("error_end", each(lambda s: s.error[s.step > horizon_end - last_steps]))
+        if n_steps is not None:
+            add("error_end", [None if s is None else s.error[w >= n_steps - last_steps]
+                              for s, w in zip(self.future, self.window_step, strict=True)])
         return out
 
 
@@ -166,6 +171,7 @@ def score_flights(predictor: Predictor, flights: Sequence[tuple[np.ndarray, np.n
         draws = measurement_samples(f.samples, f.noise_var, np.random.default_rng([seed, i]))
         out.future[i] = score_forecast(f, truth, last, predictor.dt)
         out.energy[i], out.crps[i] = energy_score(draws, truth), crps(draws, truth)
+        out.window_step[i] = np.rint((f.times - queries[i][0][0]) / predictor.dt)
     return out
 
 
