@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from omegaconf import OmegaConf, open_dict
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from tests.conftest import TINY
 from tvae import metrics as ev
@@ -205,6 +205,27 @@ def test_a_saved_result_that_is_not_one_is_named(make_cfg, tmp_path, text):
     with pytest.raises(ValueError, match=rf"results\.a={re.escape(str(bad))} is not a "
                                          r"results\.json of tvae-eval or tvae-cv"):
         compare(cfg)
+
+
+def test_saved_results_on_other_simulated_flights_are_not_paired(tiny_run, make_cfg, tmp_path):
+    """Simulated flights had the ids 0..n-1 whatever the data's seed: results on two other
+    test sets passed the pairing check, and the ratio table paired unrelated flights."""
+    saved = {}
+    for seed in (0, 7):
+        cfg = make_cfg(f"ckpt={tiny_run['ckpt']}", *_eval_overrides(tmp_path), f"data.seed={seed}",
+                       "log_to_mlflow=false", config_name="eval")
+        with open_dict(cfg):
+            cfg.output_dir = str(tmp_path / f"seed{seed}")
+        evaluate(cfg)
+        saved[seed] = tmp_path / f"seed{seed}" / "results.json"
+
+    def paired(a: Path, b: Path) -> DictConfig:
+        return make_cfg(f"+results.a={a}", f"+results.b={b}", "reference=b",
+                        "log_to_mlflow=false", config_name="compare")
+
+    compare(paired(saved[0], saved[0]))
+    with pytest.raises(ValueError, match="same test flights; these differ in 12 flight ids"):
+        compare(paired(saved[7], saved[0]))
 
 
 def test_results_given_different_numbers_of_observations_are_not_compared(make_cfg, tmp_path):

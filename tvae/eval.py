@@ -10,6 +10,7 @@ predictor, with bootstrap intervals over flights and proper scores of the sample
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import logging
 from dataclasses import dataclass
@@ -189,8 +190,8 @@ def evaluate_predictor(predictor: Predictor, flights: list[tuple[np.ndarray, np.
 
 @dataclass(frozen=True)
 class _TestFlights:
-    """The test flights of cfg.data, their ids (recorded ids, else their indices), the data's
-    split (None for data without ids) and grid."""
+    """The test flights of cfg.data, their ids (recorded ids, else index and content: see
+    `_content_ids`), the data's split (None for data without ids) and grid."""
 
     flights: list[tuple[np.ndarray, np.ndarray]]
     ids: list[str]
@@ -206,8 +207,16 @@ def _flights(cfg: DictConfig) -> _TestFlights:
     if not flights:
         raise ValueError("the test set is empty")
     split = dm.split()
-    return _TestFlights(flights, split["test"] if split else [str(i) for i in range(len(flights))],
-                        split, dm.spec)
+    return _TestFlights(flights, split["test"] if split else _content_ids(flights), split,
+                        dm.spec)
+
+
+def _content_ids(flights: list[tuple[np.ndarray, np.ndarray]]) -> list[str]:
+    """Ids of flights that have none (simulated): index and a digest of the flight, so that a
+    paired comparison of saved results finds two test sets of other flights (another
+    data.seed) different, as it does recorded ids."""
+    return [f"{i}:{hashlib.sha256(t.tobytes() + x.tobytes()).hexdigest()[:12]}"
+            for i, (t, x) in enumerate(flights)]
 
 
 def _check_scorable(predictor: Predictor, ckpt: str, run_id: str | None, cfg: DictConfig,
