@@ -305,6 +305,23 @@ def test_eval_end_to_end_logs_to_the_models_run(tiny_run, make_cfg, tmp_path):
     assert metrics["eval/error_given30"] == pytest.approx(result["vs_given"]["error"][2])
 
 
+def test_a_checkpoint_whose_run_is_in_another_store_logs_to_a_new_run(tiny_run, make_cfg,
+                                                                        tmp_path, caplog):
+    """A checkpoint copied away from its store had been scored, then failed on MLflow's
+    'Run not found' while logging (exit status 1, nothing logged)."""
+    import mlflow
+
+    uri = f"sqlite:///{tmp_path}/elsewhere.db"
+    cfg = make_cfg(f"ckpt={tiny_run['ckpt']}", *_eval_overrides(tmp_path)[:-1],
+                   f"tracking_uri={uri}", config_name="eval")
+    with caplog.at_level("WARNING", logger="tvae.eval"):
+        result = evaluate(cfg)
+    assert "is not in" in caplog.text and "the results go to a new run" in caplog.text
+    client = mlflow.MlflowClient(uri)
+    (run,) = client.search_runs([client.get_experiment_by_name("eval").experiment_id])
+    assert run.data.metrics["eval/error_mean"] == pytest.approx(result["error_mean"])
+
+
 def test_compare_two_runs_makes_one_table_and_shared_figures(tiny_run, make_cfg, tmp_path):
     from tvae.train import train
 

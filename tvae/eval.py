@@ -253,8 +253,16 @@ def _scalar_metrics(result: dict[str, Any]) -> dict[str, float]:
 def _log_to_mlflow(tracking_uri: str, experiment: str, run_id: str | None,
                    values: dict[str, float], files: list[Path], name: str) -> None:
     import mlflow
+    from mlflow.exceptions import MlflowException
 
     client = mlflow.MlflowClient(tracking_uri=tracking_uri)
+    if run_id is not None:
+        try:
+            client.get_run(run_id)
+        except MlflowException:  # a checkpoint copied from another store
+            log.warning("the model's MLflow run %s is not in %s: the results go to a new run "
+                        "of experiment %r", run_id, tracking_uri, experiment)
+            run_id = None
     if run_id is None:
         exp = client.get_experiment_by_name(experiment)
         exp_id = exp.experiment_id if exp else client.create_experiment(experiment)
