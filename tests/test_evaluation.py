@@ -329,7 +329,8 @@ def test_compare_two_runs_makes_one_table_and_shared_figures(tiny_run, make_cfg,
     train(physics_cfg)
     physics_ckpt = Path(physics_cfg.paths.output_dir) / "checkpoints/best.ckpt"
     cfg = make_cfg(f"+models.tvae={tiny_run['ckpt']}", f"+models.physics={physics_ckpt}",
-                   *_eval_overrides(tmp_path), config_name="compare")
+                   *_eval_overrides(tmp_path), "robustness=[[0,0],[0.95,0]]",
+                   config_name="compare")
     with open_dict(cfg):
         cfg.output_dir = str(tmp_path / "cmp")
     results = compare(cfg)
@@ -337,6 +338,13 @@ def test_compare_two_runs_makes_one_table_and_shared_figures(tiny_run, make_cfg,
     table = (tmp_path / "cmp" / "table.md").read_text()
     assert "| tvae |" in table and "| physics |" in table
     assert (tmp_path / "cmp" / "error_vs_horizon.png").stat().st_size > 10_000
+    # the ball model cannot predict from the 1-2 observations left of 30 at 95 % dropped: a
+    # dash and the reason (it had ended the comparison in its traceback), the TVAE's number
+    rows = (tmp_path / "cmp" / "robustness.md").read_text().splitlines()
+    assert re.fullmatch(r"\| 0% \| 0% \| \d\.\d{3} \| \d\.\d{3} \|", rows[2])
+    assert re.fullmatch(r"\| 95% \| 0% \| \d\.\d{3} \| – \|", rows[3])
+    assert any(r.startswith("–: physics at 95% dropped, 0% outliers: the physics model needs "
+                            "at least 3 observations") for r in rows)
 
 
 def test_unknown_model_references_are_clear_errors(make_cfg, tmp_path):

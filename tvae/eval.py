@@ -442,21 +442,31 @@ def _robustness_rows(rows: Any) -> list[tuple[float, float]]:
 def robustness_table(models: dict[str, str], flights, rows: list[tuple[float, float]],
                      cfg: DictConfig) -> str:
     """Mean future error given n_given observations when those are corrupted: one row per
-    (missing rate, outlier rate) of `rows`, one column per model."""
+    (missing rate, outlier rate) of `rows`, one column per model; a model that cannot
+    predict some flight from what is left of its observations (the ball model needs 3) gets
+    "–" there and a note saying why."""
     names = list(models)
     predictors = {n: load_predictor(resolve_model(models[n], cfg.tracking_uri)[0]) for n in names}
     lines = ["| dropped given obs | outliers in given obs | " + " | ".join(names) + " |",
              "|---|---|" + "---|" * len(names)]
+    notes = []
     for missing, outliers in rows:
         cells = []
         for n in names:
-            s = metrics.forecast_flights(predictors[n], flights, cfg.n_given, cfg.n_samples,
-                                    cfg.seed, missing_rate=missing, outlier_rate=outliers)
+            try:
+                s = metrics.forecast_flights(predictors[n], flights, cfg.n_given, cfg.n_samples,
+                                             cfg.seed, missing_rate=missing,
+                                             outlier_rate=outliers)
+            except ValueError as exc:
+                cells.append("–")
+                notes.append(f"–: {n} at {missing:.0%} dropped, {outliers:.0%} outliers: {exc}")
+                continue
             cells.append(f"{s.error.mean():.3f}")
         lines.append(f"| {missing:.0%} | {outliers:.0%} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + (f"\n\nmean error (m) over the observed future given the first "
                                f"{cfg.n_given} observations, of which the stated fractions "
-                               "were dropped or replaced by uniform outliers.\n")
+                               "were dropped or replaced by uniform outliers.\n") + \
+        "".join(f"\n{note}\n" for note in notes)
 
 
 def _tagged_runs(tracking_uri: str, tag: str) -> dict[str, str]:
