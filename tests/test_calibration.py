@@ -139,10 +139,15 @@ def test_cli_refuses_data_on_another_grid(tiny_run, make_cfg, tmp_path):
     ("temperature=abc", r"temperature must be a number .*got 'abc'"),
     ("temperature=0", "temperature must be a number in"),
     ("out={tmp}/cal.onnx", "names an ONNX file, but a calibrated model is a checkpoint"),
+    # (these had failed as min() of an empty list, int not iterable, and "more than 0")
+    ("calibration.given=[]", r"calibration.given must be a non-empty list of integers >= 1"),
+    ("calibration.given=10", r"calibration.given must be a non-empty list .* got 10"),
+    ("calibration.given=[0]", r"every entry of calibration.given must be >= 1, got 0"),
+    ("anchor.enabled=true anchor.given=5", r"anchor.given must be a non-empty list"),
 ])
 def test_bad_cli_settings_are_refused_before_the_data_is_read(tiny_run, make_cfg, tmp_path,
                                                                override, match):
-    cfg = make_cfg("ckpt=/no/such/best.ckpt", override.format(tmp=tmp_path),
+    cfg = make_cfg("ckpt=/no/such/best.ckpt", *override.format(tmp=tmp_path).split(),
                    config_name="calibrate")
     with pytest.raises(CalibrationError, match=match):
         calibrate(cfg)  # (before the checkpoint is looked for)

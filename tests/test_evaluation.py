@@ -164,7 +164,9 @@ def test_evaluate_predictor_checks_the_data(make_cfg):
     ("given=[-5,10]", "every entry of given must be >= 1, got -5"),
     ("n_given=0", "n_given must be >= 1, got 0"),
     ("latency_calls=0", "latency_calls must be >= 1"),
-    ("bootstrap.resamples=0", "bootstrap.resamples must be >= 1"),
+    ("bootstrap.resamples=0", "bootstrap.resamples must be >= 100"),
+    # 5 resamples gave intervals that did not hold the estimate
+    ("bootstrap.resamples=5", "bootstrap.resamples must be >= 100, got 5"),
     ("bootstrap.level=1.5", r"bootstrap.level must be a number in \(0, 1\)"),
     ("n_samples=1", "n_samples must be >= 2"),
 ])
@@ -176,6 +178,23 @@ def test_bad_scoring_settings_are_refused_before_any_model_runs(make_cfg, tmp_pa
                    config_name="eval")
     with pytest.raises(ValueError, match=match):
         evaluate(cfg)  # (before the checkpoint is looked for)
+
+
+@pytest.mark.parametrize("override", ["given=10", "given=[]"])
+def test_the_curves_given_must_be_a_list(make_cfg, tmp_path, override):
+    """given=10 had ended in "'int' object is not iterable" from inside scoring."""
+    cfg = make_cfg("ckpt=/no/such/model.ckpt", *_eval_overrides(tmp_path), override,
+                   config_name="eval")
+    with pytest.raises(TypeError, match="given must be a non-empty list of integers >= 1"):
+        evaluate(cfg)
+
+
+def test_the_curve_runs_in_order_whatever_the_order_given(make_cfg):
+    """given=[30,10,20] had kept that order in the CSV and drawn a scrambled interval band."""
+    cfg = make_cfg("ckpt=x", "given=[30,10,20,10]", "latency_calls=1",
+                   "bootstrap.resamples=100", config_name="eval")
+    assert evaluate_predictor(_line_predictor(), _line_flights(), cfg)["vs_given"]["n"] == \
+        [10, 20, 30]
 
 
 def test_bad_compare_settings_are_refused_before_any_model_runs(make_cfg, tmp_path):

@@ -186,7 +186,7 @@ def test_eval_and_calibration_refuse_flights_the_model_has_seen(make_cfg, tmp_pa
     alone.parent.mkdir(parents=True)
     shutil.copy(ckpt, alone)
     uri = f"sqlite:///{tmp_path}/mlruns/mlflow.db"
-    quick = ["given=[10]", "latency_calls=1", "bootstrap.resamples=20", "log_to_mlflow=false",
+    quick = ["given=[10]", "latency_calls=1", "bootstrap.resamples=100", "log_to_mlflow=false",
              f"tracking_uri={uri}"]
     for model in (ckpt, alone):
         with pytest.raises(SeenFlightsError, match=r"of the 32 flights scored here are the "

@@ -40,6 +40,7 @@ from tvae.forecaster import flight_arrays
 from tvae.heldout import SeenFlightsError, check_unseen, run_split
 from tvae.nets.tvae import TVAEConfig
 from tvae.predictor import Predictor, build_predictor
+from tvae.query import check_counts
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +113,8 @@ class _Coverage:
         probe = self.predictor(float(config[KEY]))
         usable = metrics.usable_lengths(flights, probe.horizon)
         longest = max(usable, default=0)
-        self.given = tuple(int(n) for n in given if 0 < int(n) < min(longest, probe.n_steps))
+        given = _counts("calibration.given", given)
+        self.given = tuple(n for n in given if n < min(longest, probe.n_steps))
         if not self.given:
             raise CalibrationError(
                 f"no validation flight has more than min(given) = {min(given)} observations "
@@ -251,6 +253,13 @@ def _flights(cfg: DictConfig, config: dict[str, Any], ckpt: Path, run_id: str | 
     return {name: flight_arrays(dm, name) for name in ("train", "val")}
 
 
+def _counts(name: str, value: Any) -> list[int]:
+    try:
+        return check_counts(name, value)
+    except (TypeError, ValueError) as exc:
+        raise CalibrationError(str(exc)) from None
+
+
 def calibrate(cfg: DictConfig) -> Calibration:
     """`tvae-calibrate`: fit τ for cfg.ckpt on cfg.data's validation flights (or take
     cfg.temperature) and write the checkpoint with it to cfg.out (default: <ckpt
@@ -265,6 +274,8 @@ def calibrate(cfg: DictConfig) -> Calibration:
                                f"checkpoint: write a .ckpt, then export it with tvae-export")
     if cfg.get("temperature") is not None:  # checked before the data is read
         check_temperature(cfg.temperature)
+    given = _counts("calibration.given", cfg.calibration.given)
+    knots = _counts("anchor.given", cfg.anchor.given) if cfg.anchor.enabled else []
     saved = read_checkpoint(ckpt)
     config, _ = tvae_parts(saved, str(ckpt))  # before any data is read
     flights = _flights(cfg, config, ckpt, saved.get("mlflow_run_id"))
@@ -272,12 +283,12 @@ def calibrate(cfg: DictConfig) -> Calibration:
         from tvae.anchor import anchor_checkpoint
 
         anchored = anchor_checkpoint(ckpt, out, flights["train"], flights["val"],
-                                     list(cfg.anchor.given), int(cfg.anchor.n_samples),
+                                     knots, int(cfg.anchor.n_samples),
                                      int(cfg.anchor.seed))
         print(anchored.describe())
         ckpt = out
     settings = cfg.calibration
-    result = calibrate_checkpoint(ckpt, out, flights["val"], list(settings.given),
+    result = calibrate_checkpoint(ckpt, out, flights["val"], given,
                                   int(settings.n_samples), int(settings.seed),
                                   int(settings.repeats), cfg.get("temperature"))
     print(result.describe())

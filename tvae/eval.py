@@ -27,7 +27,7 @@ from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
 from tvae.forecaster import DataSpec, flight_arrays
 from tvae.heldout import SeenFlightsError, check_unseen, run_split
 from tvae.predictor import Predictor, load_predictor
-from tvae.query import check_count, check_seed
+from tvae.query import check_count, check_counts, check_seed
 from tvae.report import END_STEPS, markdown_table, ratio_table, write_outputs
 
 log = logging.getLogger(__name__)
@@ -56,6 +56,8 @@ def resolve_model(ref: str, tracking_uri: str) -> tuple[str, str | None]:
     return local, run.info.run_id
 
 
+# fewer resamples give intervals that need not even hold the estimate (BCa corrects from them)
+MIN_RESAMPLES = 100
 HEADLINE = ("error", "error_end", "loglik", "energy", "axis_1sigma", "axis_2sigma",
             "ball_1sigma", "ball_2sigma")
 
@@ -92,11 +94,11 @@ def check_settings(cfg: DictConfig) -> None:
     """The scoring settings, checked before any data is read or model run (a bad one would
     fail deep inside scoring, or silently score something else: a negative n slices)."""
     check_count("n_given", cfg.n_given, minimum=1)
-    for n in cfg.get("given") or []:
-        check_count("every entry of given", n, minimum=1)
+    if cfg.get("given") is not None:
+        check_counts("given", cfg.given)
     check_count("n_samples", cfg.n_samples, minimum=2)
     check_count("latency_calls", cfg.latency_calls, minimum=1)
-    check_count("bootstrap.resamples", cfg.bootstrap.resamples, minimum=1)
+    check_count("bootstrap.resamples", cfg.bootstrap.resamples, minimum=MIN_RESAMPLES)
     level = cfg.bootstrap.level
     if isinstance(level, bool) or not isinstance(level, int | float) or not 0 < level < 1:
         raise ValueError(f"bootstrap.level must be a number in (0, 1), got {level!r}")
@@ -112,7 +114,8 @@ def score_predictor(predictor: Predictor, flights: list[tuple[np.ndarray, np.nda
         raise ValueError(f"the data has D = {flights[0][1].shape[1]} but the model predicts "
                          f"D = {predictor.dim}")
     n_given = int(cfg.n_given)
-    given = list(cfg.given) if cfg.get("given") else list(range(5, predictor.n_steps, 5))
+    given = check_counts("given", cfg.given) if cfg.get("given") is not None else \
+        list(range(5, predictor.n_steps, 5))
     for name, n in [("n_given", n_given), *(("given", n) for n in given)]:
         if n >= predictor.n_steps:
             raise ValueError(f"{name}={n} must be smaller than the model's horizon of "

@@ -8,6 +8,7 @@ and, for observations, the row.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
@@ -217,6 +218,15 @@ def check_count(name: str, value: Any, minimum: int, maximum: int | None = None)
         bounds = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
         raise ValueError(f"{name} must be {bounds}, got {value}")
     return int(value)
+
+
+def check_counts(name: str, value: Any, minimum: int = 1) -> list[int]:
+    """A non-empty list of integers >= minimum (numbers of given observations, say), sorted
+    and distinct: a curve or a fit over them does not depend on how they were written."""
+    if isinstance(value, str | bytes) or not isinstance(value, Sequence) or not value:
+        raise TypeError(f"{name} must be a non-empty list of integers >= {minimum}, e.g. "
+                        f"{name}=[10,30], got {value!r}")
+    return sorted({check_count(f"every entry of {name}", n, minimum) for n in value})
 
 
 def check_seed(seed: Any) -> int | None:

@@ -42,7 +42,7 @@ from tvae.heldout import (
 )
 from tvae.models import ForecastModule
 from tvae.nets.tvae import TVAEConfig
-from tvae.query import check_count
+from tvae.query import check_count, check_counts
 from tvae.run_summary import log_headline_metrics, log_summary_params
 from tvae.tracking import Heartbeat, RunRecord, prepare_store
 
@@ -180,8 +180,7 @@ def check_run_config(cfg: DictConfig) -> None:
     for step in ("anchor", "calibration"):  # run after training: checked before it
         settings = cfg.get(step) or {}
         if settings.get("enabled"):
-            for n in settings.get("given") or []:
-                check_count(f"every entry of {step}.given", n, minimum=1)
+            check_counts(f"{step}.given", settings.get("given"))
             check_count(f"{step}.n_samples", settings.get("n_samples"), minimum=2)
             if step == "calibration":
                 check_count("calibration.repeats", settings.get("repeats"), minimum=1)
