@@ -263,6 +263,51 @@ def test_an_atomic_save_replaces_a_file_whole_or_not_at_all(tmp_path, monkeypatc
     assert sorted(p.name for p in tmp_path.iterdir()) == ["last.ckpt"]
 
 
+class _FillsUp:
+    """A file on a disk with `room` bytes left: writes beyond them fail as the disk does."""
+
+    def __init__(self, file, room: int) -> None:
+        self.file, self.room = file, room
+
+    def write(self, data) -> int:
+        data = memoryview(data).cast("B")
+        n = min(len(data), self.room)
+        self.file.write(data[:n])
+        self.room -= n
+        if n < len(data):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return n
+
+    def __getattr__(self, name: str):
+        return getattr(self.file, name)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.file.close()
+
+
+def test_a_disk_that_fills_mid_write_is_named_and_keeps_the_previous_file(tmp_path,
+                                                                            monkeypatch):
+    """torch.save's zip writer had turned the disk's OSError into 'RuntimeError: [enforce fail
+    at inline_container.cc] unexpected pos', naming neither the file nor the cause."""
+    import os
+
+    path = tmp_path / "last.ckpt"
+    save_atomically({"epoch": 0}, path)
+    real_fdopen = os.fdopen
+    monkeypatch.setattr(os, "fdopen", lambda fd, mode: _FillsUp(real_fdopen(fd, mode), 4096))
+    with pytest.raises(CheckpointWriteError, match=rf"could not write checkpoint "
+                                                   rf"{re.escape(str(path))}: No space left "
+                                                   rf"on device") as caught:
+        save_atomically({"epoch": 1, "w": torch.zeros(100_000)}, path)
+    monkeypatch.undo()
+    assert caught.value.errno == errno.ENOSPC
+    assert torch.load(path) == {"epoch": 0}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last.ckpt"]
+
+
 def test_a_fitted_model_has_no_training_to_resume(make_cfg, tmp_path):
     (tmp_path / "any.ckpt").write_bytes(b"")
     with pytest.raises(ValueError, match="physics model is fitted in one go"):

@@ -8,6 +8,7 @@ for every save of `tvae-train` (ModelCheckpoint's best and last, the fitted phys
 
 from __future__ import annotations
 
+import io
 import os
 import tempfile
 from pathlib import Path
@@ -42,7 +43,11 @@ def save_atomically(obj: Any, path: str | Path) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             os.fchmod(f.fileno(), 0o666 & ~_UMASK)  # as open() would make it, not mkstemp's 0600
-            torch.save(obj, f)
+            # serialised first: torch's zip writer turns the file's OSError (a full disk) into
+            # a RuntimeError that names neither the file nor the cause
+            buffer = io.BytesIO()
+            torch.save(obj, buffer)
+            f.write(buffer.getbuffer())
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
