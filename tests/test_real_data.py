@@ -242,6 +242,42 @@ def test_eval_and_calibration_refuse_flights_the_model_has_seen(make_cfg, tmp_pa
                           "data.seed=1", *quick, config_name="eval"))
 
 
+def test_a_run_folder_used_again_keeps_each_runs_split_and_checkpoint(make_cfg, tmp_path):
+    """A second run in a first one's folder sets the first's checkpoints aside. Its split.json
+    had stayed behind, overwritten by the second's: the first model was then scored on its own
+    training flights without a word. Its MLflow run's best_checkpoint tag still named the
+    path, now the second model's. And a start that failed had already moved them."""
+    from tvae.checkpoint import read_checkpoint
+    from tvae.eval import evaluate, resolve_model
+    from tvae.heldout import SeenFlightsError
+    from tvae.train import train
+
+    data = ["data=real", f"data.path={MPI}"]
+    tiny = ["debug=tiny", "test=false", "data.windows_per_epoch=16", "trainer.max_epochs=1"]
+    folder = tmp_path / "run" / "checkpoints"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        train(make_cfg(*data, *tiny))
+        first = read_checkpoint(folder / "best.ckpt")["mlflow_run_id"]
+        split = json.loads((tmp_path / "run" / "split.json").read_text())
+        with pytest.raises(ValueError, match="no such run"):
+            train(make_cfg(*data, *tiny, "data.seed=1",
+                           "logger.mlflow.run_id=0123456789abcdef0123456789abcdef"))
+        assert (folder / "best.ckpt").is_file() and not folder.with_name(
+            "checkpoints.previous-1").exists()
+        train(make_cfg(*data, *tiny, "data.seed=1"))
+    aside = folder.with_name("checkpoints.previous-1")
+    assert json.loads((aside / "split.json").read_text()) == split
+    assert json.loads((folder / "split.json").read_text())["seed"] == 1
+    uri = f"sqlite:///{tmp_path}/mlruns/mlflow.db"
+    with pytest.raises(SeenFlightsError, match="scored here are the model's train or val"):
+        evaluate(make_cfg(f"ckpt={aside / 'best.ckpt'}", *data, "data.seed=1", "given=[10]",
+                          "latency_calls=1", "log_to_mlflow=false", f"tracking_uri={uri}",
+                          config_name="eval"))
+    ckpt, run_id = resolve_model(first, uri)
+    assert run_id == first and read_checkpoint(ckpt)["mlflow_run_id"] == first
+
+
 def test_an_edited_recordings_file_is_still_the_same_recordings():
     """Its digest changed (a stray row dropped), its path and flight ids did not: still
     checked; a copy elsewhere is known by its digest."""

@@ -47,7 +47,10 @@ def resolve_model(ref: str, tracking_uri: str) -> tuple[str, str | None]:
         raise ValueError(f"{ref!r} is neither a checkpoint file nor an MLflow run id in "
                          f"{tracking_uri}") from None
     best = run.data.tags.get("best_checkpoint")
-    if best and Path(best).is_file():
+    # the tagged path is taken where the file there is still this run's: a run folder used
+    # again holds another run's best.ckpt at that path (this one's was set aside)
+    if best and Path(best).is_file() and \
+            read_checkpoint(best).get("mlflow_run_id") in (None, run.info.run_id):
         return best, run.info.run_id
     try:
         local = client.download_artifacts(run.info.run_id, "checkpoints/best.ckpt")

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 log = logging.getLogger(__name__)
-SPLIT_FILE = "split.json"  # in the run folder, beside checkpoints/, and in the MLflow run
+SPLIT_FILE = "split.json"  # in the run folder, in its checkpoints/, and in the MLflow run
 PRETRAINED = "pretrained"  # a fine-tuning run's split: that of the model it started from
 
 
@@ -27,13 +27,14 @@ class SplitChangedError(SeenFlightsError):
 
 def run_split(ckpt: str | Path, run_id: str | None = None, tracking_uri: str | None = None,
               beside: bool = True) -> tuple[dict[str, Any], str] | None:
-    """The split of the run that wrote `ckpt` and where it was found: split.json in the run
-    folder (<run>/checkpoints/<ckpt>; not looked for without `beside`), else MLflow run
-    `run_id`'s artifact; None if neither is at hand (a checkpoint copied on its own,
-    simulated data)."""
-    folder = Path(ckpt).resolve().parent.parent / SPLIT_FILE if beside else None
-    if folder is not None and folder.is_file():
-        return _read(folder), str(folder)
+    """The split of the run that wrote `ckpt` and where it was found: split.json beside it,
+    else in the run folder (<run>/checkpoints/<ckpt>; neither looked for without `beside`),
+    else MLflow run `run_id`'s artifact; None if none is at hand (a checkpoint copied on its
+    own, simulated data)."""
+    here = Path(ckpt).resolve().parent
+    for path in (here / SPLIT_FILE, here.parent / SPLIT_FILE) if beside else ():
+        if path.is_file():
+            return _read(path), str(path)
     if not (run_id and tracking_uri):
         log.info("%s: no %s of its training run found; its held-out flights are not checked",
                  ckpt, SPLIT_FILE)

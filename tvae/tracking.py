@@ -111,14 +111,16 @@ class RunRecord:
         for path in existing:
             client.log_artifact(self.run_id, path, "checkpoints")
 
-    def log_split(self, split: dict, path: Path) -> None:
-        """The data split as split.json, next to the checkpoints and in the run."""
+    def log_split(self, split: dict, paths: list[Path]) -> None:
+        """The data split as split.json at each of `paths` (the run folder, its checkpoint
+        folder) and in the run."""
         import json
 
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(split, indent=1))
+        for path in paths:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(split, indent=1))
         if self.logger is not None:
-            self.logger.experiment.log_artifact(self.run_id, str(path))
+            self.logger.experiment.log_artifact(self.run_id, str(paths[0]))
 
     def log_load_summary(self, summary: dict[str, Any]) -> None:
         """What the data load read, repaired and dropped: load_summary.json, and its top-level

@@ -85,10 +85,10 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
         ckpt_cb.dirpath = str(Path(ckpt_path).resolve().parent)
         if isinstance(ckpt_cb, BestAndLastCheckpoint):  # (a moved folder: tvae.checkpointing)
             ckpt_cb.resumed_run = resume.get("mlflow_run_id")
-    if resume is None and ckpt_cb is not None and ckpt_cb.dirpath and \
-            rank_zero_only.rank == 0:
-        _set_aside(Path(ckpt_cb.dirpath))
     logger, continued, origin = _make_logger(cfg, model, datamodule, resume)
+    if resume is None and ckpt_cb is not None and ckpt_cb.dirpath and \
+            rank_zero_only.rank == 0:  # (once the run can start: a failed start moves nothing)
+        _set_aside(Path(ckpt_cb.dirpath))
     # One MLflow run, kept by global rank 0; under DDP the other processes only train. Each
     # process knows its rank before `fit` from its launcher: Lightning's (one node), torchrun
     # or srun.
@@ -110,7 +110,11 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
                                           model_cfg.get("tracking_uri"))
             if pretrained is not None:  # what the weights it starts from learned on
                 split = {**split, PRETRAINED: pretrained}
-            record.log_split(split, Path(cfg.paths.output_dir) / SPLIT_FILE)
+            # also beside the checkpoints: set aside, moved or copied, they take it along
+            folders = [Path(cfg.paths.output_dir),
+                       *([Path(ckpt_cb.dirpath)] if ckpt_cb is not None and ckpt_cb.dirpath
+                         else [])]
+            record.log_split(split, [f / SPLIT_FILE for f in dict.fromkeys(folders)])
         load_summary = datamodule.load_summary()
         if load_summary is not None:  # what was read from the recordings, repaired and dropped
             record.log_load_summary(load_summary)
@@ -322,6 +326,9 @@ def _set_aside(folder: Path) -> None:
         n += 1
     aside = folder.with_name(f"{folder.name}.previous-{n}")
     folder.rename(aside)
+    split = folder.parent / SPLIT_FILE  # (of a run that kept it only in the run folder)
+    if split.is_file() and not (aside / SPLIT_FILE).exists():
+        split.rename(aside / SPLIT_FILE)
     log.warning("%s held the checkpoints of an earlier run: moved to %s (resume a run with "
                 "ckpt_path=<its last.ckpt>)", folder, aside)
 
