@@ -1,6 +1,7 @@
 """`model.init_from`: a fine-tuned model starts from the loaded weights; mismatches are errors
 that name what differs."""
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -102,8 +103,10 @@ def test_mismatches_name_every_differing_field(tiny_run, make_cfg):
         _model(make_cfg, "model=physics", f"+model.init_from={ckpt}")
 
 
-def test_fine_tuning_trains_on_from_the_checkpoint(tiny_run, make_cfg):
-    cfg = make_cfg(*TINY, f"model.init_from={tiny_run['ckpt']}", "logger=none", "test=false",
+def test_fine_tuning_trains_on_from_the_checkpoint(tiny_run, make_cfg, tmp_path):
+    pre = tmp_path / "pre.ckpt"
+    shutil.copy(tiny_run["ckpt"], pre)
+    cfg = make_cfg(*TINY, f"model.init_from={pre}", "logger=none", "test=false",
                    "data.seed=3", "trainer.max_epochs=1")
     result = run_training(cfg)
     tuned = load_predictor(result.best_checkpoint).forecaster
@@ -111,10 +114,13 @@ def test_fine_tuning_trains_on_from_the_checkpoint(tiny_run, make_cfg):
     assert tuned.config == source.config  # same network and scaling, new weights
     assert not _same_samples(tuned, source, source.config.n_steps)
     # resuming it: its standardisation is the pre-trained model's, not this data's, and that
-    # is no reason to refuse (it was)
+    # is no reason to refuse (it was); its checkpoint holds every weight, so the pre-trained
+    # file is not needed any more (resuming had failed once it was gone)
+    pre.unlink()
     last = Path(result.best_checkpoint).with_name("last.ckpt")
     with open_dict(cfg):
         cfg.trainer.max_epochs, cfg.ckpt_path = 2, str(last)
     resumed = run_training(cfg)
     assert torch.load(Path(resumed.best_checkpoint).with_name("last.ckpt"),
                       weights_only=True)["epoch"] == 1
+    assert load_predictor(resumed.best_checkpoint).forecaster.config == source.config

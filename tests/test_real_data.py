@@ -240,6 +240,15 @@ def test_eval_and_calibration_refuse_flights_the_model_has_seen(make_cfg, tmp_pa
                                                r"\) train or val flights"):
         evaluate(make_cfg(f"ckpt={tmp_path / 'tuned/checkpoints/best.ckpt'}", *data,
                           "data.seed=1", *quick, config_name="eval"))
+    # resumed once the pre-trained file is gone, it keeps that record (from its own split)
+    with open_dict(tuned):
+        tuned.model.init_from = str(tmp_path / "moved-away.ckpt")
+        tuned.trainer.max_epochs = 2
+        tuned.ckpt_path = str(tmp_path / "tuned/checkpoints/last.ckpt")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        train(tuned)
+    assert json.loads((tmp_path / "tuned/split.json").read_text())["pretrained"] == saved
 
 
 def test_a_run_folder_used_again_keeps_each_runs_split_and_checkpoint(make_cfg, tmp_path):

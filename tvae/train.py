@@ -79,6 +79,9 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
     split = datamodule.split()  # recorded data: the flight ids of each split, else None
     resume = _resume_checkpoint(ckpt_path, model, split,
                                 (cfg.get("trainer") or {}).get("max_epochs"))
+    model_cfg = cfg.get("model") or {}
+    if resume is not None and model.pretrained is not None:
+        model.resume_fine_tuning(resume)
     if resume is not None and ckpt_cb is not None:
         # go on in the run's own checkpoint folder: Lightning then restores the best score and
         # path, so best.ckpt stays the best over the whole run
@@ -105,9 +108,12 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
                          **(cfg.get("tags") or {})})
         log_summary_params(record, model, datamodule, resumed=continued)
         if split is not None and rank_zero:  # held-out flights, to evaluate on the same ones
-            model_cfg = cfg.get("model") or {}
-            pretrained = pretrained_split(model_cfg.get("init_from"),
-                                          model_cfg.get("tracking_uri"))
+            init_from = model_cfg.get("init_from")
+            if resume is not None and init_from:  # the run's own record of it (it may be gone)
+                own = run_split(ckpt_path)
+                pretrained = own[0].get(PRETRAINED) if own else None
+            else:
+                pretrained = pretrained_split(init_from, model_cfg.get("tracking_uri"))
             if pretrained is not None:  # what the weights it starts from learned on
                 split = {**split, PRETRAINED: pretrained}
             # also beside the checkpoints: set aside, moved or copied, they take it along

@@ -16,7 +16,7 @@ import torch
 from lightning.pytorch.strategies import Strategy
 
 from tvae.checkpoint import FORMAT_KEY, FORMAT_VERSION
-from tvae.finetune import Pretrained
+from tvae.finetune import SCALING, Pretrained
 from tvae.forecaster import build_forecaster
 
 # Validation: mean future error at these steps ahead of the last given observation.
@@ -84,6 +84,16 @@ class ForecastModule(L.LightningModule):
         if stage == "fit" and self.pretrained is not None:
             self.forecaster = self.pretrained.load(self.kind, self.forecaster)
             self.hparams["config"] = self.forecaster.config.to_dict()
+
+    def resume_fine_tuning(self, ckpt: dict[str, Any]) -> None:
+        """A fine-tuning run resumed from its checkpoint `ckpt`: that holds every weight, and
+        the scaling the run trains with, so the pre-trained model is not read again (its file
+        may be gone)."""
+        stored = ckpt["hyper_parameters"]["config"]
+        self.forecaster = build_forecaster(self.kind, {**self.forecaster.config.to_dict(),
+                                                       **{k: stored[k] for k in SCALING}})
+        self.hparams["config"] = self.forecaster.config.to_dict()
+        self.pretrained = None
 
     def fit_directly(self, flights: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
         """Estimate a gradient-free forecaster from training flights (times, positions)."""
