@@ -143,6 +143,8 @@ class FlightDataModule(L.LightningDataModule):
                             f"{translation!r}")
         if not horizon > 0 or not rate_hz > 0:
             raise ValueError(f"horizon and rate_hz must be > 0, got {horizon}, {rate_hz}")
+        if seed < 0:  # (numpy's SeedSequence refuses it, naming no setting)
+            raise ValueError(f"data.seed must be >= 0, got {seed}")
         if batch_size < 1 or windows_per_epoch < batch_size:
             raise ValueError(
                 f"need batch_size >= 1 and windows_per_epoch >= batch_size, got {batch_size}, "

@@ -432,6 +432,18 @@ def test_physics_loss_is_the_gaussian_nll_of_the_future_under_its_samples(monkey
     assert float(got) == pytest.approx(float(torch.stack(expected).mean()), rel=1e-5)
 
 
+def test_the_physics_loss_repeats():
+    """Its samples came from the OS-seeded stream: two identical physics runs scored (and
+    checkpointed) different val/loss values."""
+    forecaster = _physics_predictor().forecaster
+    t = torch.arange(216) / 180.0
+    flight = torch.stack([-1.4 * t, 4.5 * t, 0.3 + 2.3 * t - 4.9 * t**2], -1)
+    batch = {"values": flight.expand(4, -1, -1) + 0.01 * torch.randn(4, 216, 3),
+             "mask": torch.ones(4, 216, dtype=torch.bool), "cut": torch.tensor([10, 20, 30, 40])}
+    first, second = (forecaster.loss_terms(batch)["loss"].item() for _ in range(2))
+    assert first == second and np.isfinite(first)
+
+
 @pytest.mark.parametrize("dt, stride", [(1 / 180, 14), (1 / 100, 8), (1 / 30, 2), (0.5, 1)])
 def test_the_default_integration_step_is_the_nearest_0_08_s(dt, stride):
     f = _physics_predictor(integration_stride=0, dt=dt).forecaster

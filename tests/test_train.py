@@ -158,12 +158,20 @@ def test_bad_config_values_fail_early_with_the_name(make_cfg):
         with pytest.raises(ValueError, match=r"trainer.max_epochs must be an integer >= 1, or "
                                              r"-1 for no limit"):
             train(make_cfg(*TINY, f"trainer.max_epochs={bad}"))
-    with pytest.raises(ValueError, match="seed must be an integer, got 'abc'"):
+    with pytest.raises(ValueError, match="seed must be an integer .*, got 'abc'"):
         train(make_cfg(*TINY, "seed=abc"))
+    for bad in ("seed=-1", "seed=4294967296"):  # (Lightning's error named no setting)
+        with pytest.raises(ValueError, match=r"seed must be an integer in \[0, 2\*\*32\)"):
+            train(make_cfg(*TINY, bad))
+    with pytest.raises(ValueError, match="data.seed must be >= 0, got -1"):
+        train(make_cfg(*TINY, "data.seed=-1"))
 
 
 @pytest.mark.parametrize("override, error, match", [
     ("n_samples=0", ValueError, "n_samples must be >= 2, got 0"),
+    # (found by validation after the first training epoch)
+    ("n_given=300", ValueError, r"val_given = 300 \(n_given\) must be smaller than the "
+                                r"model's horizon of \d+ grid steps"),
     ("plot_flights=abc", TypeError, "plot_flights must be an integer"),
     ("plot_flights=-1", ValueError, "plot_flights must be >= 0"),
     ("trainer.check_val_every_n_epoch=3", ValueError, "check_val_every_n_epoch must be 1"),
@@ -183,6 +191,8 @@ def test_settings_used_after_training_are_checked_before_it(make_cfg, tmp_path, 
 
 
 def test_validation_that_cannot_score_the_future_is_an_error(make_cfg):
+    """Flights shorter than the horizon (0.5 s of 1.2 s) that end before n_given."""
     with pytest.raises(ValueError, match="no validation flight has an observation after its "
-                                         "first val_given = 400 steps"):
-        train(make_cfg(*TINY, "n_given=400", "logger=none", "test=false"))
+                                         "first val_given = 100 steps"):
+        train(make_cfg(*TINY, "n_given=100", "data.simulator.duration=0.5", "logger=none",
+                       "test=false"))

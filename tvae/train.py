@@ -165,8 +165,9 @@ def check_run_config(cfg: DictConfig) -> None:
     """The run-level values that would otherwise fail deep inside Lightning, or worse, pass:
     `trainer.max_epochs=0` trains nothing and tests the untrained model."""
     seed = cfg.get("seed")
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise ValueError(f"seed must be an integer, got {seed!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+        raise ValueError(f"seed must be an integer in [0, 2**32) (numpy's seed range), got "
+                         f"{seed!r}")
     epochs = (cfg.get("trainer") or {}).get("max_epochs")
     if epochs is not None and (isinstance(epochs, bool) or not isinstance(epochs, int) or
                                not (epochs >= 1 or epochs == -1)):

@@ -63,6 +63,11 @@ class ForecastModule(L.LightningModule):
         self.pretrained = Pretrained.of(self.forecaster, init_from, refit_scaling, tracking_uri)
         if isinstance(val_given, bool) or not isinstance(val_given, int) or val_given < 1:
             raise ValueError(f"val_given must be a positive integer, got {val_given!r}")
+        n_steps = self.forecaster.config.n_steps
+        if val_given >= n_steps:  # (validation would find it after the first epoch)
+            raise ValueError(f"val_given = {val_given} (n_given) must be smaller than the "
+                             f"model's horizon of {n_steps} grid steps: nothing would be left "
+                             f"to forecast")
         self.kind = kind
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
         # primitives only: checkpoints load with weights_only=True, without Hydra

@@ -148,7 +148,8 @@ class PhysicsForecaster(nn.Module):
         given = mask & (steps < cut[:, None])
         usable = given.sum(1) >= self.min_observations
         values, mask, given, cut = values[usable], mask[usable], given[usable], cut[usable]
-        samples = self.sample(values, given, 16)
+        # seeded: the score (the physics run's val/loss, its checkpoint's) repeats run to run
+        samples = self.sample(values, given, 16, torch.Generator().manual_seed(0))
         var = samples.var(0) + self.noise_std**2  # (B, T, D)
         future = mask & (steps >= cut[:, None])
         nll = gaussian_nll(samples.mean(0), values, torch.log(var), future).mean()
