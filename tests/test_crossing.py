@@ -162,3 +162,6 @@ def test_bad_forecast_arguments_name_the_problem():
         Forecast(times, samples.tolist(), np.zeros(3))
     with pytest.raises(ValueError, match=r"noise_var must have one variance per axis \(3,\)"):
         Forecast(times, samples, np.zeros(2))
+    for bad in ([-5.0, 0.0, 0.0], [np.nan, 0.0, 0.0]):  # (had given a negative / NaN covariance)
+        with pytest.raises(ValueError, match="noise_var must be finite variances >= 0"):
+            Forecast(times, samples, bad)

@@ -521,6 +521,23 @@ def test_the_stale_runs_command_names_a_bad_setting_or_store_in_one_line(argv, m
     assert re.fullmatch(rf"python -m tvae\.runs: error: {message}.*", err[-1])
 
 
+def test_a_run_whose_heartbeat_tag_is_no_number_is_judged_by_its_start(tmp_path, caplog):
+    """One hand-edited tag had failed the whole listing ('could not convert string')."""
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    experiment = client.create_experiment("train")
+    edited, quiet = (client.create_run(experiment).info for _ in range(2))
+    client.set_tag(edited.run_id, runs.HEARTBEAT_TAG, "not-a-number")
+    client.set_tag(quiet.run_id, runs.HEARTBEAT_TAG, "1000.0")  # long ago
+    with caplog.at_level("WARNING", logger="tvae.runs"):
+        found = {r.run_id: r.last_seen for r in runs.find_stale(client, older_than_s=3600)}
+    assert found == {quiet.run_id: 1000.0}  # the edited one started just now
+    assert f"run {edited.run_id}: its heartbeat tag 'not-a-number' is not a unix time" in \
+        caplog.text
+    later = edited.start_time / 1000 + 7200
+    found = {r.run_id: r.last_seen for r in runs.find_stale(client, 3600, now=later)}
+    assert found == {quiet.run_id: 1000.0, edited.run_id: edited.start_time / 1000}
+
+
 def test_a_state_of_another_folder_names_no_best_checkpoint_of_this_run(tmp_path):
     """Only last.ckpt copied to a new folder: its state names the old folder's best.ckpt,
     which Lightning kept as the best path, so a resume that failed before its first epoch

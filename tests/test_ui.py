@@ -47,6 +47,12 @@ def test_urls_open_the_runs_in_model_training_mode():
     assert query == {"workflowType": "machine_learning", "compareRunsMode": "CHART"}
 
 
+def test_an_ipv6_host_is_bracketed_in_the_servers_url():
+    """http://::1:5999 had been sent as the Host header, which MLflow refuses (HTTP 403)."""
+    assert LeanServer("sqlite:///x.db", host="::1", port=5999).url == "http://[::1]:5999"
+    assert LeanServer("sqlite:///x.db", port=5999).url == "http://127.0.0.1:5999"
+
+
 def test_the_listing_names_experiments_with_runs_only():
     default, train = Experiment("0", "Default", False), Experiment("3", "train", True)
     text = describe("http://h:1", [default, train])

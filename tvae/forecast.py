@@ -89,6 +89,9 @@ class Forecast:
         if self.noise_var.shape != samples.shape[2:]:
             raise ValueError(f"noise_var must have one variance per axis "
                              f"({samples.shape[2]},), got shape {self.noise_var.shape}")
+        if not (np.isfinite(self.noise_var) & (self.noise_var >= 0)).all():
+            raise ValueError(f"noise_var must be finite variances >= 0, got "
+                             f"{self.noise_var.tolist()}")
         for arr in (self.times, self.samples, self.noise_var):
             _frozen(arr)  # cached summaries must not go stale
 

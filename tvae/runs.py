@@ -16,18 +16,21 @@ turns RUNNING again, and its end sets the true status.
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
 
 from tvae.config import configured
 
+log = logging.getLogger(__name__)
 HEARTBEAT_TAG = "heartbeat"  # unix time (s) at which the run's process was last alive
 HEARTBEAT_S = 30.0  # how often training refreshes it
 STALE_AFTER_S = 20 * HEARTBEAT_S  # twenty missed heartbeats: no live run is that quiet
@@ -50,12 +53,27 @@ def find_stale(client: MlflowClient, older_than_s: float = STALE_AFTER_S,
         return []
     stale = []
     for run in _all_pages(client, list(experiments)):
-        beat = run.data.tags.get(HEARTBEAT_TAG)
-        last_seen = float(beat) if beat is not None else run.info.start_time / 1000
+        last_seen = _last_seen(run)
         if now - last_seen >= older_than_s:
             stale.append(StaleRun(run.info.run_id, experiments[run.info.experiment_id],
                                   run.info.run_name, last_seen))
     return stale
+
+
+def _last_seen(run: Any) -> float:
+    """Unix time of a run's last heartbeat; its start where it sent none, or where the tag is
+    no number (edited by hand: one such run had failed the whole listing)."""
+    beat = run.data.tags.get(HEARTBEAT_TAG)
+    try:
+        seen = float(beat) if beat is not None else math.nan
+    except ValueError:
+        seen = math.nan
+    if math.isfinite(seen):
+        return seen
+    if beat is not None:
+        log.warning("run %s: its %s tag %r is not a unix time; taking its start time",
+                    run.info.run_id, HEARTBEAT_TAG, beat)
+    return run.info.start_time / 1000
 
 
 def _all_pages(client: MlflowClient, experiment_ids: list[str]) -> list:

@@ -79,7 +79,7 @@ class LeanServer:
 
     def __init__(self, store: str, host: str = "127.0.0.1", port: int = 5000) -> None:
         self.store, self.host, self.port = store, host, port
-        self.url = f"http://{host}:{port}"
+        self.url = f"http://{f'[{host}]' if ':' in host else host}:{port}"  # (IPv6 bracketed)
         self.process: subprocess.Popen | None = None
 
     def start(self, timeout: float = 60.0) -> LeanServer:
