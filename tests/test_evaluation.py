@@ -148,6 +148,22 @@ def test_the_horizon_end_and_the_curve_are_counted_in_time(make_cfg, camera):
     assert sum(r["horizon"]["count"]) == sum(r["flights"]["totals"]["error"]["count"])
 
 
+def test_results_json_is_strict_json_and_reads_back(make_cfg, tmp_path):
+    """NaN (an interval of one flight) had been written as a bare NaN, which is no JSON."""
+    from tvae.eval import _saved_result
+    from tvae.report import write_outputs
+
+    cfg = make_cfg("ckpt=x", "given=[10]", "latency_calls=1", "bootstrap.resamples=100",
+                   config_name="eval")
+    result = evaluate_predictor(_line_predictor(), _line_flights(1), cfg)
+    assert np.isnan(result["ci"]["error"]).all()  # one flight: no interval
+    write_outputs({"line": result}, tmp_path)
+    text = (tmp_path / "results.json").read_text()
+    json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in results.json"))
+    back = _saved_result(str(tmp_path / "results.json"), "line")
+    assert np.isnan(back["ci"]["error"]).all() and back["error_mean"] == result["error_mean"]
+
+
 def test_evaluate_predictor_checks_the_data(make_cfg):
     cfg = make_cfg("ckpt=x", config_name="eval")
     p = _line_predictor()

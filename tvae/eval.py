@@ -28,7 +28,7 @@ from tvae.forecaster import DataSpec, flight_arrays
 from tvae.heldout import SeenFlightsError, check_unseen, run_split
 from tvae.predictor import Predictor, load_predictor
 from tvae.query import check_count, check_counts, check_seed
-from tvae.report import END_STEPS, markdown_table, ratio_table, write_outputs
+from tvae.report import END_STEPS, json_numbers, markdown_table, ratio_table, write_outputs
 
 log = logging.getLogger(__name__)
 
@@ -368,7 +368,7 @@ def _saved_result(path: str, name: str) -> dict[str, Any]:
     if not file.is_file():
         raise FileNotFoundError(f"results.{name}={path}: no such file")
     try:
-        saved = json.loads(file.read_text())
+        saved = json_numbers(json.loads(file.read_text()))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"results.{name}={path} is not a results.json of tvae-eval or "
                          f"tvae-cv: {exc}") from None

@@ -5,13 +5,36 @@ ratios to a reference model)."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from tvae import scoring
 
 END_STEPS = 10  # "end of the horizon": the last 10 grid steps of the model's window
+
+
+def json_safe(value: Any) -> Any:
+    """`value` with every non-finite float as None: strict JSON (NaN is no JSON; readers other
+    than Python's refuse it). `json_numbers` reads it back."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def json_numbers(value: Any) -> Any:
+    """A results.json as read: every null a NaN (results hold numbers, lists and strings)."""
+    if isinstance(value, dict):
+        return {k: json_numbers(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [json_numbers(v) for v in value]
+    return math.nan if value is None else value
 
 
 def write_outputs(results: dict[str, dict], out_dir: Path) -> list[Path]:
@@ -22,7 +45,7 @@ def write_outputs(results: dict[str, dict], out_dir: Path) -> list[Path]:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     files = [out_dir / "results.json"]
-    files[0].write_text(json.dumps(results, indent=1))
+    files[0].write_text(json.dumps(json_safe(results), indent=1, allow_nan=False))
     for name, r in results.items():
         h = r["horizon"]
         rows = ["step,seconds_ahead,error_mean,error_std,count"] + [
