@@ -29,6 +29,7 @@ from tvae.ui import (
     free_port,
     runs_url,
 )
+from tvae.ui import main as ui_main
 
 
 def _query(url: str) -> tuple[str, dict[str, str]]:
@@ -105,6 +106,13 @@ def test_the_cli_serves_the_store_prints_working_urls_and_stops_on_sigterm(tmp_p
                 assert json.load(answer)["experiment"]["name"] == "train"
         with pytest.raises(RuntimeError, match="already answers.*--port"):
             LeanServer(store, port=port).start()
+        previous = signal.getsignal(signal.SIGTERM)  # (main sets its own)
+        try:
+            with pytest.raises(SystemExit, match=r"^python -m tvae.ui: something already "
+                                                 r"answers"):
+                ui_main(["--store", store, "--port", str(port)])  # one line, no traceback
+        finally:
+            signal.signal(signal.SIGTERM, previous)
         ui.send_signal(signal.SIGTERM)
         assert ui.wait(timeout=20) == 0
         assert "MLflow server stopped." in ui.stdout.read()

@@ -133,8 +133,12 @@ class LeanServer:
         request = urllib.request.Request(f"{self.url}/api/2.0/mlflow/{endpoint}",
                                          data=json.dumps(body).encode(), method="POST",
                                          headers={"Content-Type": "application/json"})
-        with urllib.request.urlopen(request, timeout=30) as response:
-            return json.load(response)
+        try:
+            with urllib.request.urlopen(request, timeout=30) as response:
+                return json.load(response)
+        except OSError as exc:  # urllib's HTTPError and URLError are OSErrors
+            raise RuntimeError(f"the MLflow server at {self.url} did not answer {endpoint}: "
+                               f"{exc}") from None
 
     def __enter__(self) -> LeanServer:
         return self.start() if self.process is None else self
@@ -191,6 +195,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         sys.exit(f"mlflow server exited with status {server.process.returncode}")
     except KeyboardInterrupt:
         print("MLflow server stopped.")
+    except (RuntimeError, TimeoutError) as exc:  # (the server is stopped by then)
+        sys.exit(f"python -m tvae.ui: {exc}")
 
 
 if __name__ == "__main__":
