@@ -23,6 +23,8 @@ from tvae.forecaster import DataSpec
 
 log = logging.getLogger(__name__)
 
+MAX_STEPS = 20_000  # grid steps of a window: 20 s at 1 kHz; more is no ball flight's
+
 
 class _RandomWindows(IterableDataset):
     """One epoch of freshly sampled training batches: this process's and worker's share of it.
@@ -156,6 +158,10 @@ class FlightDataModule(L.LightningDataModule):
         self.rate_hz = rate_hz
         self.dt = 1.0 / rate_hz
         self.n_steps = int(round(horizon * rate_hz))
+        if not 2 <= self.n_steps <= MAX_STEPS:  # (rate_hz=1e9 had asked numpy for TiBs)
+            raise ValueError(f"horizon × rate_hz = {horizon} s × {rate_hz:g} Hz gives a grid of "
+                             f"{self.n_steps} steps: it needs 2 to {MAX_STEPS} (is rate_hz in "
+                             f"Hz and horizon in seconds?)")
         self.batch_size = batch_size
         self.n_batches = windows_per_epoch // batch_size
         self.val_fraction = val_fraction

@@ -258,6 +258,15 @@ def test_the_fence_is_robust_and_leaves_axes_without_spread_alone():
 
 
 # --- per-axis settings must have D entries -----------------------------------------------------
+@pytest.mark.parametrize("override", ["rate_hz=1e9", "horizon=0.001"])
+def test_a_grid_of_absurd_size_is_refused(override):
+    """rate_hz=1e9 (GHz for Hz?) had asked numpy for 3 TiB; a grid of one step forecasts
+    nothing."""
+    name, value = override.split("=")
+    with pytest.raises(ValueError, match=r"gives a grid of \d+ steps: it needs 2 to 20000"):
+        SimDataModule(**{name: float(value)})
+
+
 @pytest.mark.parametrize(
     "build, match",
     [
