@@ -164,6 +164,13 @@ def test_results_json_is_strict_json_and_reads_back(make_cfg, tmp_path):
     assert np.isnan(back["ci"]["error"]).all() and back["error_mean"] == result["error_mean"]
 
 
+def test_a_forecast_without_spread_or_noise_has_no_likelihood_and_says_so():
+    """numpy's 'Matrix is not positive definite' had named neither the forecast nor why."""
+    flat = Forecast(np.arange(3) * 0.01, np.zeros((4, 3, 3)), np.zeros(3))
+    with pytest.raises(ValueError, match="not positive definite .* no likelihood"):
+        ev.score_forecast(flat, np.zeros((3, 3)), -0.01, 0.01)
+
+
 def test_evaluate_predictor_checks_the_data(make_cfg):
     cfg = make_cfg("ckpt=x", config_name="eval")
     p = _line_predictor()

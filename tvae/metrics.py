@@ -39,7 +39,12 @@ def score_forecast(forecast: Forecast, truth: np.ndarray, last_given: float,
     time on that observation's step counts as the next one)."""
     resid = truth - forecast.mean  # (K, D)
     cov = forecast.measurement_cov  # (K, D, D)
-    chol = np.linalg.cholesky(cov)
+    try:
+        chol = np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        raise ValueError("the forecast's covariance (sample spread + sensor noise) is not "
+                         "positive definite at some time: samples without spread and a zero "
+                         "sensor noise have no likelihood") from None
     white = np.linalg.solve(chol, resid[..., None])[..., 0]  # (K, D)
     maha2 = (white**2).sum(-1)
     logdet = 2 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(-1)
