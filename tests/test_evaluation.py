@@ -266,8 +266,13 @@ def test_saved_results_on_other_simulated_flights_are_not_paired(tiny_run, make_
                         "log_to_mlflow=false", config_name="compare")
 
     compare(paired(saved[0], saved[0]))
-    with pytest.raises(ValueError, match="same test flights; these differ in 12 flight ids"):
+    with pytest.raises(ValueError, match="same test flights; these differ in 12 flight ids$"):
         compare(paired(saved[7], saved[0]))
+    old = json.loads(saved[0].read_text())  # as written before flights had content ids
+    old["tvae"]["flights"]["ids"] = [str(i) for i in range(6)]
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    with pytest.raises(ValueError, match="names its simulated flights by index only"):
+        compare(paired(tmp_path / "old.json", saved[0]))
 
 
 def test_results_given_different_numbers_of_observations_are_not_compared(make_cfg, tmp_path):
@@ -362,6 +367,23 @@ def test_a_checkpoint_whose_run_is_in_another_store_logs_to_a_new_run(tiny_run, 
     client = mlflow.MlflowClient(uri)
     (run,) = client.search_runs([client.get_experiment_by_name("eval").experiment_id])
     assert run.data.metrics["eval/error_mean"] == pytest.approx(result["error_mean"])
+
+
+def test_results_of_a_deleted_run_go_to_a_new_run(tmp_path, caplog):
+    """A run in MLflow's trash passed the lookup, then refused the logging."""
+    import mlflow
+
+    from tvae.eval import _log_to_mlflow
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = mlflow.MlflowClient(uri)
+    deleted = client.create_run(client.create_experiment("train")).info.run_id
+    client.delete_run(deleted)
+    with caplog.at_level("WARNING", logger="tvae.eval"):
+        _log_to_mlflow(uri, "eval", deleted, {"eval/error_mean": 0.5}, [], "eval-tvae")
+    assert f"{deleted} is not in" in caplog.text
+    (run,) = client.search_runs([client.get_experiment_by_name("eval").experiment_id])
+    assert run.data.metrics == {"eval/error_mean": 0.5}
 
 
 def test_compare_two_runs_makes_one_table_and_shared_figures(tiny_run, make_cfg, tmp_path):

@@ -240,15 +240,19 @@ def test_eval_and_calibration_refuse_flights_the_model_has_seen(make_cfg, tmp_pa
                                                r"\) train or val flights"):
         evaluate(make_cfg(f"ckpt={tmp_path / 'tuned/checkpoints/best.ckpt'}", *data,
                           "data.seed=1", *quick, config_name="eval"))
-    # resumed once the pre-trained file is gone, it keeps that record (from its own split)
+    # resumed once the pre-trained file is gone, from its last.ckpt copied on its own, it
+    # keeps that record (its run's split.json in MLflow)
+    elsewhere = tmp_path / "elsewhere" / "last.ckpt"
+    elsewhere.parent.mkdir()
+    shutil.copy(tmp_path / "tuned/checkpoints/last.ckpt", elsewhere)
     with open_dict(tuned):
         tuned.model.init_from = str(tmp_path / "moved-away.ckpt")
         tuned.trainer.max_epochs = 2
-        tuned.ckpt_path = str(tmp_path / "tuned/checkpoints/last.ckpt")
+        tuned.ckpt_path = str(elsewhere)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         train(tuned)
-    assert json.loads((tmp_path / "tuned/split.json").read_text())["pretrained"] == saved
+    assert json.loads((elsewhere.parent / "split.json").read_text())["pretrained"] == saved
 
 
 def test_a_run_folder_used_again_keeps_each_runs_split_and_checkpoint(make_cfg, tmp_path):
@@ -258,7 +262,7 @@ def test_a_run_folder_used_again_keeps_each_runs_split_and_checkpoint(make_cfg, 
     path, now the second model's. And a start that failed had already moved them."""
     from tvae.checkpoint import read_checkpoint
     from tvae.eval import evaluate, resolve_model
-    from tvae.heldout import SeenFlightsError
+    from tvae.heldout import SeenFlightsError, run_split
     from tvae.train import train
 
     data = ["data=real", f"data.path={MPI}"]
@@ -277,6 +281,9 @@ def test_a_run_folder_used_again_keeps_each_runs_split_and_checkpoint(make_cfg, 
         train(make_cfg(*data, *tiny, "data.seed=1"))
     aside = folder.with_name("checkpoints.previous-1")
     assert json.loads((aside / "split.json").read_text()) == split
+    # one set aside by code that left its split behind: the run folder's is not its own
+    (aside / "split.json").unlink()
+    assert run_split(aside / "best.ckpt") is None
     assert json.loads((folder / "split.json").read_text())["seed"] == 1
     uri = f"sqlite:///{tmp_path}/mlruns/mlflow.db"
     with pytest.raises(SeenFlightsError, match="scored here are the model's train or val"):

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import re
+import shlex
 import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -11,6 +13,7 @@ from pathlib import Path
 import mlflow
 import optuna
 import pytest
+import yaml
 from hydra.conf import ConfigSourceInfo
 from hydra.core.hydra_config import HydraConfig
 from hydra.core.override_parser.overrides_parser import OverridesParser
@@ -178,16 +181,29 @@ def test_a_jobs_data_arguments_give_tvae_eval_the_same_data(make_cfg, overrides)
     assert not any("sweep_trial" in o for o in given)
 
 
-def test_a_jobs_config_folders_lead_its_data_arguments(make_cfg):
-    """`tvae-train --config-dir=<folder>`: a data config there needs the folder at tvae-eval."""
+def test_a_jobs_config_folders_lead_its_data_arguments(make_cfg, tmp_path):
+    """`tvae-train --config-dir=<folder>`: a data config there needs the folder at tvae-eval,
+    given before the overrides (argparse had refused every override after the flag)."""
+    folder = tmp_path / "conf"
+    (folder / "data").mkdir(parents=True)
+    (folder / "data" / "mine.yaml").write_text("defaults:\n  - sim\n  - _self_\nn_test: 7\n")
     job = make_cfg("debug=tiny")
-    folder = str(Path(__file__).resolve().parent / "conf")
     OmegaConf.set_readonly(job.hydra, False)
     job.hydra.runtime.config_sources.append(
-        ConfigSourceInfo(path=folder, schema="file", provider="command-line"))
+        ConfigSourceInfo(path=str(folder), schema="file", provider="command-line"))
     HydraConfig.instance().set_config(job)
-    assert data_arguments(job, "eval") == [f"--config-dir={folder}", "data=sim",
-                                           "data.batch_size=16", "data.windows_per_epoch=64"]
+    given = data_arguments(job, "eval")
+    assert given == [f"--config-dir={folder}", "data=sim", "data.batch_size=16",
+                     "data.windows_per_epoch=64"]
+    study = _study_with(["minimize"], [{"params": {"a": 1}, "values": [0.1], "user_attrs": {
+        "checkpoint": "/c/1.ckpt", "data_arguments": [given[0], "data=mine"]}}])
+    line = next(x for x in summary(study).splitlines() if "evaluate:" in x)
+    command = shlex.split(line.split(":", 1)[1])
+    assert command[:3] == ["tvae-eval", f"--config-dir={folder}", "ckpt=/c/1.ckpt"]
+    shown = subprocess.run([sys.executable, "-m", "tvae.eval", *command[1:], "--cfg", "job"],
+                           capture_output=True, text=True, timeout=120)
+    assert shown.returncode == 0, shown.stderr
+    assert yaml.safe_load(shown.stdout)["data"]["n_test"] == 7
 
 
 def test_the_summary_command_names_the_studies_when_one_is_unknown(tmp_path, capsys):

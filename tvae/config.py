@@ -91,7 +91,6 @@ def silence_benign_warnings() -> None:
     warnings.filterwarnings("ignore", message=r"Your `IterableDataset` has `__len__` defined")
 
 
-
 def data_arguments(cfg: DictConfig, config_name: str) -> list[str]:
     """The command-line arguments that give conf/<config_name>.yaml (e.g. tvae-eval's) the
     data config of `cfg`, a job's composed config (Hydra's runtime config set): its config

@@ -263,11 +263,13 @@ def _log_to_mlflow(tracking_uri: str, experiment: str, run_id: str | None,
 
     client = mlflow.MlflowClient(tracking_uri=tracking_uri)
     if run_id is not None:
-        try:
-            client.get_run(run_id)
-        except MlflowException:  # a checkpoint copied from another store
-            log.warning("the model's MLflow run %s is not in %s: the results go to a new run "
-                        "of experiment %r", run_id, tracking_uri, experiment)
+        try:  # a checkpoint copied from another store, or a run since deleted
+            active = client.get_run(run_id).info.lifecycle_stage == "active"
+        except MlflowException:
+            active = False
+        if not active:
+            log.warning("the model's MLflow run %s is not in %s (or deleted): the results go "
+                        "to a new run of experiment %r", run_id, tracking_uri, experiment)
             run_id = None
     if run_id is None:
         exp = client.get_experiment_by_name(experiment)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,7 @@ from typing import Any
 log = logging.getLogger(__name__)
 SPLIT_FILE = "split.json"  # in the run folder, in its checkpoints/, and in the MLflow run
 PRETRAINED = "pretrained"  # a fine-tuning run's split: that of the model it started from
+SET_ASIDE = re.compile(r"\.previous-\d+$")  # a checkpoint folder that a later run set aside
 
 
 class SeenFlightsError(ValueError):
@@ -32,7 +34,11 @@ def run_split(ckpt: str | Path, run_id: str | None = None, tracking_uri: str | N
     else MLflow run `run_id`'s artifact; None if none is at hand (a checkpoint copied on its
     own, simulated data)."""
     here = Path(ckpt).resolve().parent
-    for path in (here / SPLIT_FILE, here.parent / SPLIT_FILE) if beside else ():
+    # the run folder's split.json is not that of checkpoints set aside in it (tvae.train:
+    # <folder>.previous-<n>, by code that did not move the split along): the next run's
+    candidates = [here / SPLIT_FILE] + ([] if SET_ASIDE.search(here.name) else
+                                        [here.parent / SPLIT_FILE])
+    for path in candidates if beside else ():
         if path.is_file():
             return _read(path), str(path)
     if not (run_id and tracking_uri):

@@ -263,7 +263,9 @@ def _describe(trial: FrozenTrial, names: list[str]) -> list[str]:
         data = trial.user_attrs.get(DATA_ARGUMENTS) or [
             o for o in trial.user_attrs.get("overrides") or []
             if o.lstrip("+~").split("=")[0].split(".")[0] == "data"]
-        lines.append(f"  evaluate:   {shlex.join(['tvae-eval', f'ckpt={ckpt}', *data])}")
+        flags = [a for a in data if a.startswith("--")]  # before the overrides (argparse)
+        command = ["tvae-eval", *flags, f"ckpt={ckpt}", *(a for a in data if a not in flags)]
+        lines.append(f"  evaluate:   {shlex.join(command)}")
     return lines
 
 

@@ -79,7 +79,6 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
     split = datamodule.split()  # recorded data: the flight ids of each split, else None
     resume = _resume_checkpoint(ckpt_path, model, split,
                                 (cfg.get("trainer") or {}).get("max_epochs"))
-    model_cfg = cfg.get("model") or {}
     if resume is not None and model.pretrained is not None:
         model.resume_fine_tuning(resume)
     if resume is not None and ckpt_cb is not None:
@@ -89,15 +88,15 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
         if isinstance(ckpt_cb, BestAndLastCheckpoint):  # (a moved folder: tvae.checkpointing)
             ckpt_cb.resumed_run = resume.get("mlflow_run_id")
     logger, continued, origin = _make_logger(cfg, model, datamodule, resume)
-    if resume is None and ckpt_cb is not None and ckpt_cb.dirpath and \
-            rank_zero_only.rank == 0:  # (once the run can start: a failed start moves nothing)
-        _set_aside(Path(ckpt_cb.dirpath))
     # One MLflow run, kept by global rank 0; under DDP the other processes only train. Each
     # process knows its rank before `fit` from its launcher: Lightning's (one node), torchrun
     # or srun.
     rank_zero = rank_zero_only.rank == 0
     record = RunRecord(logger if rank_zero else None, continued)
     try:
+        if resume is None and ckpt_cb is not None and ckpt_cb.dirpath and rank_zero:
+            _set_aside(Path(ckpt_cb.dirpath))  # (once the run can start: a failed start moves
+            # nothing; a failed move ends the run FAILED)
         # no checkpoint callback (callbacks=none): no checkpoints, not Lightning's default one
         trainer: L.Trainer = instantiate(cfg, "trainer", callbacks=[*callbacks, Heartbeat(record)],
                                          logger=logger or False, plugins=[AtomicCheckpointIO()],
@@ -108,14 +107,7 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
                          **(cfg.get("tags") or {})})
         log_summary_params(record, model, datamodule, resumed=continued)
         if split is not None and rank_zero:  # held-out flights, to evaluate on the same ones
-            init_from = model_cfg.get("init_from")
-            if resume is not None and init_from:  # the run's own record of it (it may be gone)
-                own = run_split(ckpt_path)
-                pretrained = own[0].get(PRETRAINED) if own else None
-            else:
-                pretrained = pretrained_split(init_from, model_cfg.get("tracking_uri"))
-            if pretrained is not None:  # what the weights it starts from learned on
-                split = {**split, PRETRAINED: pretrained}
+            split = _with_pretrained(split, cfg, resume, ckpt_path)
             # also beside the checkpoints: set aside, moved or copied, they take it along
             folders = [Path(cfg.paths.output_dir),
                        *([Path(ckpt_cb.dirpath)] if ckpt_cb is not None and ckpt_cb.dirpath
@@ -319,6 +311,26 @@ def _run_exists(tracking_uri: str, run_id: str) -> bool:
             return False
         raise
     return run.info.lifecycle_stage != "deleted"
+
+
+def _with_pretrained(split: dict[str, Any], cfg: DictConfig, resume: dict[str, Any] | None,
+                     ckpt_path: str | None) -> dict[str, Any]:
+    """The data split, and for a fine-tuning run the split of the model it started from
+    (`pretrained`, what those weights learned on): resumed, the run's own record of it (its
+    split.json beside the checkpoint or in its MLflow run: the pre-trained file may be gone),
+    else read from `model.init_from`. None where that model saved none (simulated data)."""
+    model_cfg = cfg.get("model") or {}
+    init_from = model_cfg.get("init_from")
+    if not init_from:
+        return split
+    pretrained = None
+    if resume is not None:
+        mlflow_cfg = (cfg.get("logger") or {}).get("mlflow") or {}
+        own = run_split(ckpt_path, resume.get("mlflow_run_id"), mlflow_cfg.get("tracking_uri"))
+        pretrained = own[0].get(PRETRAINED) if own else None
+    if pretrained is None:
+        pretrained = pretrained_split(init_from, model_cfg.get("tracking_uri"))
+    return split if pretrained is None else {**split, PRETRAINED: pretrained}
 
 
 def _set_aside(folder: Path) -> None:
