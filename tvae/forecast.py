@@ -7,6 +7,7 @@ reads only the mean pays for nothing else.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -89,7 +90,7 @@ class Forecast:
         if self.noise_var.shape != samples.shape[2:]:
             raise ValueError(f"noise_var must have one variance per axis "
                              f"({samples.shape[2]},), got shape {self.noise_var.shape}")
-        if not (np.isfinite(self.noise_var) & (self.noise_var >= 0)).all():
+        if not all(0 <= v < math.inf for v in self.noise_var.tolist()):  # (D floats: fast)
             raise ValueError(f"noise_var must be finite variances >= 0, got "
                              f"{self.noise_var.tolist()}")
         for arr in (self.times, self.samples, self.noise_var):
