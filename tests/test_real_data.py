@@ -292,6 +292,13 @@ def test_a_run_folder_used_again_keeps_each_runs_split_and_checkpoint(make_cfg, 
                           config_name="eval"))
     ckpt, run_id = resolve_model(first, uri)
     assert run_id == first and read_checkpoint(ckpt)["mlflow_run_id"] == first
+    # a run on simulated data (no split) after it leaves no split.json of another run there
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        train(make_cfg("debug=tiny", "data.n_train=40", "data.n_test=8", "test=false"))
+    assert not (tmp_path / "run" / "split.json").exists()
+    assert json.loads((folder.with_name("checkpoints.previous-2") / "split.json")
+                      .read_text())["seed"] == 1
 
 
 def test_an_edited_recordings_file_is_still_the_same_recordings():

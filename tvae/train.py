@@ -318,7 +318,8 @@ def _with_pretrained(split: dict[str, Any], cfg: DictConfig, resume: dict[str, A
     """The data split, and for a fine-tuning run the split of the model it started from
     (`pretrained`, what those weights learned on): resumed, the run's own record of it (its
     split.json beside the checkpoint or in its MLflow run: the pre-trained file may be gone),
-    else read from `model.init_from`. None where that model saved none (simulated data)."""
+    else read from `model.init_from`; no `pretrained` where that model saved no split
+    (simulated data)."""
     model_cfg = cfg.get("model") or {}
     init_from = model_cfg.get("init_from")
     if not init_from:
@@ -345,9 +346,12 @@ def _set_aside(folder: Path) -> None:
         n += 1
     aside = folder.with_name(f"{folder.name}.previous-{n}")
     folder.rename(aside)
-    split = folder.parent / SPLIT_FILE  # (of a run that kept it only in the run folder)
-    if split.is_file() and not (aside / SPLIT_FILE).exists():
-        split.rename(aside / SPLIT_FILE)
+    split = folder.parent / SPLIT_FILE  # that run's: it goes along (a run of code before kept
+    if split.is_file():  # it only in the run folder), so that none is left for the next run
+        if (aside / SPLIT_FILE).exists():
+            split.unlink()
+        else:
+            split.rename(aside / SPLIT_FILE)
     log.warning("%s held the checkpoints of an earlier run: moved to %s (resume a run with "
                 "ckpt_path=<its last.ckpt>)", folder, aside)
 
