@@ -16,5 +16,5 @@ eval:
   latency_calls: 50
   bootstrap:
     level: 0.9
-    resamples: 2000
+    resamples: 2000        # at least 100
   log_to_mlflow: true       # the pooled metrics and files into one "cv" run

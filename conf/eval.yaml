@@ -16,6 +16,6 @@ seed: 0
 latency_calls: 200
 bootstrap:                  # intervals of every headline number: whole test flights resampled
   level: 0.9
-  resamples: 2000
+  resamples: 2000          # at least 100
 output_dir: ${paths.output_dir}
 log_to_mlflow: true         # metrics and files into the model's run (or a new "eval" run)

@@ -234,8 +234,8 @@ def _flights(cfg: DictConfig, config: dict[str, Any], ckpt: Path, run_id: str | 
     """cfg.data's training and validation flights, on the checkpoint's grid (else a
     ValueError), checked against the model's split: τ and the anchor's blend are fitted on
     validation flights that are neither its training nor its test flights, the anchor's ball
-    model on flights that are not its test flights (the split from the run folder, else
-    MLflow run `run_id`)."""
+    model on flights that are not its test flights (the split.json beside the checkpoint, else
+    in its run folder, else MLflow run `run_id`'s: `tvae.heldout.run_split`)."""
     silence_benign_warnings()
     dm = instantiate(cfg, "data")
     dm.setup("fit")

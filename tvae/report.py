@@ -142,7 +142,8 @@ def _totals_by_id(result: dict, key: str, ids: list[str]) -> scoring.Totals | No
     if sorted(own["ids"]) != sorted(ids):
         by_index = [all(str(i).isdigit() for i in x) for x in (own["ids"], ids)]
         hint = (" (one of them names its simulated flights by index only, as results written "
-                "before 2026-12-17 did: evaluate it again)") if by_index[0] != by_index[1] else ""
+                "before commit 06360c4 did: evaluate it again)") if by_index[0] != by_index[1] \
+            else ""
         raise ValueError("a paired comparison needs results on the same test flights; these "
                          f"differ in {len(set(own['ids']) ^ set(ids))} flight ids{hint}")
     where = {i: k for k, i in enumerate(own["ids"])}

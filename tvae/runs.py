@@ -41,7 +41,7 @@ class StaleRun:
     run_id: str
     experiment: str
     name: str
-    last_seen: float  # unix time of its last heartbeat (of its start, if it never sent one)
+    last_seen: float  # unix time of its last heartbeat (of its start if it sent none, or no number)
 
 
 def find_stale(client: MlflowClient, older_than_s: float = STALE_AFTER_S,

@@ -38,7 +38,8 @@ class ForecastModule(L.LightningModule):
     partials taking the parameters / the optimizer (the scheduler reduces on val/loss);
     needed only for gradient training. val_given: grid steps given for val/err_*.
     init_from, refit_scaling, tracking_uri: start from a trained model (`tvae.finetune`); its
-    weights are loaded when fitting starts.
+    weights are loaded when fitting starts, unless the run resumes from its own checkpoint,
+    which holds every weight and the scaling (`resume_fine_tuning`).
 
     Logged every validation epoch: val/loss (and its terms), val/err_mean (mean Euclidean error
     of the predicted mean over all observed future steps given the first `val_given` steps, in
