@@ -29,6 +29,7 @@ from tvae.heldout import SeenFlightsError, check_unseen, run_split
 from tvae.predictor import Predictor, load_predictor
 from tvae.query import check_count, check_counts, check_seed
 from tvae.report import END_STEPS, json_numbers, markdown_table, ratio_table, write_outputs
+from tvae.runs import run_exists
 
 log = logging.getLogger(__name__)
 
@@ -259,18 +260,12 @@ def _scalar_metrics(result: dict[str, Any]) -> dict[str, float]:
 def _log_to_mlflow(tracking_uri: str, experiment: str, run_id: str | None,
                    values: dict[str, float], files: list[Path], name: str) -> None:
     import mlflow
-    from mlflow.exceptions import MlflowException
 
     client = mlflow.MlflowClient(tracking_uri=tracking_uri)
-    if run_id is not None:
-        try:  # a checkpoint copied from another store, or a run since deleted
-            active = client.get_run(run_id).info.lifecycle_stage == "active"
-        except MlflowException:
-            active = False
-        if not active:
-            log.warning("the model's MLflow run %s is not in %s (or deleted): the results go "
-                        "to a new run of experiment %r", run_id, tracking_uri, experiment)
-            run_id = None
+    if run_id is not None and not run_exists(tracking_uri, run_id):  # (a checkpoint copied
+        log.warning("the model's MLflow run %s is not in %s (or deleted): the results go to "
+                    "a new run of experiment %r", run_id, tracking_uri, experiment)  # away)
+        run_id = None
     if run_id is None:
         exp = client.get_experiment_by_name(experiment)
         exp_id = exp.experiment_id if exp else client.create_experiment(experiment)

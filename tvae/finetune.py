@@ -80,7 +80,7 @@ class Pretrained:
                 "(model.config.*, data.horizon, data.rate_hz), or model.refit_scaling=true for "
                 "data whose statistics differ.")
         forecaster = fresh if self.refit_scaling else build_forecaster(
-            kind, {**target, **{k: source[k] for k in SCALING}})
+            kind, with_scaling(target, source))
         state = {k.removeprefix("forecaster."): v for k, v in ckpt["state_dict"].items()
                  if k.startswith("forecaster.")}
         if self.refit_scaling:  # the new data's standardisation, the checkpoint's weights
@@ -90,6 +90,12 @@ class Pretrained:
         log.info("model starts from %s (%s scaling)", path,
                  "the new data's" if self.refit_scaling else "the checkpoint's")
         return forecaster
+
+
+def with_scaling(config: Mapping[str, Any], source: Mapping[str, Any]) -> dict[str, Any]:
+    """`config` with the standardisation of `source` (a checkpoint's config): what a
+    fine-tuned model trains with unless refit_scaling."""
+    return {**config, **{k: source[k] for k in SCALING}}
 
 
 def _field_differences(source: Mapping[str, Any], target: Mapping[str, Any]) -> list[str]:

@@ -16,7 +16,9 @@ from typing import Any
 log = logging.getLogger(__name__)
 SPLIT_FILE = "split.json"  # in the run folder, in its checkpoints/, and in the MLflow run
 PRETRAINED = "pretrained"  # a fine-tuning run's split: that of the model it started from
-SET_ASIDE = re.compile(r"\.previous-\d+$")  # a checkpoint folder that a later run set aside
+# a checkpoint folder that a later run set aside is named <folder><SET_ASIDE_SUFFIX><n>
+SET_ASIDE_SUFFIX = ".previous-"
+SET_ASIDE = re.compile(re.escape(SET_ASIDE_SUFFIX) + r"\d+$")
 
 
 class SeenFlightsError(ValueError):

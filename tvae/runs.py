@@ -44,6 +44,17 @@ class StaleRun:
     last_seen: float  # unix time of its last heartbeat (of its start if it sent none, or no number)
 
 
+def run_exists(tracking_uri: str, run_id: str) -> bool:
+    """Whether the store holds the run, and not in its trash (deleted)."""
+    try:
+        run = MlflowClient(tracking_uri).get_run(run_id)
+    except MlflowException as exc:
+        if exc.error_code == "RESOURCE_DOES_NOT_EXIST":
+            return False
+        raise
+    return run.info.lifecycle_stage != "deleted"
+
+
 def find_stale(client: MlflowClient, older_than_s: float = STALE_AFTER_S,
                now: float | None = None) -> list[StaleRun]:
     """RUNNING runs, in every experiment, not heard from for `older_than_s` seconds or more."""

@@ -31,10 +31,11 @@ from tvae.config import (
     instantiate,
     silence_benign_warnings,
 )
-from tvae.finetune import SCALING
+from tvae.finetune import with_scaling
 from tvae.forecaster import FlightData, build_forecaster, flight_arrays
 from tvae.heldout import (
     PRETRAINED,
+    SET_ASIDE_SUFFIX,
     SPLIT_FILE,
     check_same_split,
     pretrained_split,
@@ -44,6 +45,7 @@ from tvae.models import ForecastModule
 from tvae.nets.tvae import TVAEConfig
 from tvae.query import check_count, check_counts
 from tvae.run_summary import log_headline_metrics, log_summary_params
+from tvae.runs import run_exists
 from tvae.tracking import Heartbeat, RunRecord, prepare_store
 
 log = logging.getLogger(__name__)
@@ -286,31 +288,17 @@ def _make_logger(cfg: DictConfig, model: ForecastModule, datamodule: Any,
     uri = logger_cfg.tracking_uri
     prepare_store(uri)
     run_id, origin = logger_cfg.get("run_id"), None
-    if run_id is not None and not _run_exists(uri, run_id):
+    if run_id is not None and not run_exists(uri, run_id):
         raise ValueError(f"logger.mlflow.run_id={run_id}: no such run in the MLflow store {uri} "
                          f"(or it was deleted)")
     if run_id is None and resume is not None and resume.get("mlflow_run_id"):
         run_id = resume["mlflow_run_id"]
-        if not _run_exists(uri, run_id):
+        if not run_exists(uri, run_id):
             log.warning("the checkpoint's MLflow run %s is not in the store %s (or deleted): "
                         "training goes on in a new run, tagged resumed_from_run", run_id, uri)
             run_id, origin = None, resume["mlflow_run_id"]
     logger = hydra.utils.instantiate(logger_cfg, run_name=run_name, run_id=run_id)
     return logger, run_id is not None, origin
-
-
-def _run_exists(tracking_uri: str, run_id: str) -> bool:
-    """Whether the store holds the run, and not in its trash (deleted)."""
-    import mlflow
-    from mlflow.exceptions import MlflowException
-
-    try:
-        run = mlflow.MlflowClient(tracking_uri).get_run(run_id)
-    except MlflowException as exc:
-        if exc.error_code == "RESOURCE_DOES_NOT_EXIST":
-            return False
-        raise
-    return run.info.lifecycle_stage != "deleted"
 
 
 def _with_pretrained(split: dict[str, Any], cfg: DictConfig, resume: dict[str, Any] | None,
@@ -342,9 +330,9 @@ def _set_aside(folder: Path) -> None:
     if not folder.is_dir() or not any(folder.glob("*.ckpt")):
         return
     n = 1
-    while folder.with_name(f"{folder.name}.previous-{n}").exists():
+    while folder.with_name(f"{folder.name}{SET_ASIDE_SUFFIX}{n}").exists():
         n += 1
-    aside = folder.with_name(f"{folder.name}.previous-{n}")
+    aside = folder.with_name(f"{folder.name}{SET_ASIDE_SUFFIX}{n}")
     folder.rename(aside)
     split = folder.parent / SPLIT_FILE  # that run's: it goes along (a run of code before kept
     if split.is_file():  # it only in the run folder), so that none is left for the next run
@@ -381,8 +369,7 @@ def _resume_checkpoint(ckpt_path: str | None, model: ForecastModule,
     hparams = dict(model.hparams)
     if model.pretrained is not None and not model.pretrained.refit_scaling:
         # a fine-tuned run standardises as its pre-trained model did, not as this data does
-        stored = ckpt["hyper_parameters"]["config"]
-        hparams["config"] = {**hparams["config"], **{k: stored.get(k) for k in SCALING}}
+        hparams["config"] = with_scaling(hparams["config"], ckpt["hyper_parameters"]["config"])
     check_resumable(ckpt_path, ckpt, hparams)
     return ckpt
 

@@ -16,7 +16,7 @@ import torch
 from lightning.pytorch.strategies import Strategy
 
 from tvae.checkpoint import FORMAT_KEY, FORMAT_VERSION
-from tvae.finetune import SCALING, Pretrained
+from tvae.finetune import Pretrained, with_scaling
 from tvae.forecaster import build_forecaster
 
 # Validation: mean future error at these steps ahead of the last given observation.
@@ -95,9 +95,8 @@ class ForecastModule(L.LightningModule):
         """A fine-tuning run resumed from its checkpoint `ckpt`: that holds every weight, and
         the scaling the run trains with, so the pre-trained model is not read again (its file
         may be gone)."""
-        stored = ckpt["hyper_parameters"]["config"]
-        self.forecaster = build_forecaster(self.kind, {**self.forecaster.config.to_dict(),
-                                                       **{k: stored[k] for k in SCALING}})
+        self.forecaster = build_forecaster(self.kind, with_scaling(
+            self.forecaster.config.to_dict(), ckpt["hyper_parameters"]["config"]))
         self.hparams["config"] = self.forecaster.config.to_dict()
         self.pretrained = None
 
