@@ -33,8 +33,7 @@ from hydra_plugins.tvae_sweeper.sweeper import (
     over_failure_budget,
 )
 from tvae.checkpoint import read_checkpoint
-from tvae.config import data_arguments
-from tvae.sweep_job import LAST_CHECKPOINT, SweepTrial, prediction_flops
+from tvae.sweep_job import LAST_CHECKPOINT, SweepTrial, data_arguments, prediction_flops
 from tvae.sweeps import StudyConfig, experimental_ok, summary
 from tvae.sweeps import main as sweeps_main
 

@@ -14,20 +14,23 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import lightning as L
 import numpy as np
 import optuna
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig, OmegaConf, open_dict
 from optuna.trial import TrialState
 
 from hydra_plugins.tvae_sweeper.config import TvaeSweeperConf
+from hydra_plugins.tvae_sweeper.space import element
 from tvae.checkpoint import read_checkpoint
-from tvae.config import data_arguments
+from tvae.config import CONFIG_DIR
 from tvae.heldout import SplitChangedError
 from tvae.sweeps import DATA_ARGUMENTS, STATES, Heartbeat, StudyConfig, make_pruner
 
@@ -245,3 +248,50 @@ class SweepTrial:
         raise KeyError(f"objective {name!r} is neither a metric of the run "
                        f"({sorted(result.metrics)}) nor a cost ({sorted(COSTS)})")
 
+
+def data_arguments(cfg: DictConfig, config_name: str) -> list[str]:
+    """The command-line arguments that give conf/<config_name>.yaml (e.g. tvae-eval's) the
+    data config of `cfg`, a job's composed config (Hydra's runtime config set): its config
+    folders and search path, its data group choice and each data key whose value differs from
+    that group's, whether an experiment= or debug= overlay, the command line or a sweep set it.
+    Values are resolved (`${sweep_trial}` means nothing to tvae-eval), except where both hold
+    the same text."""
+    hydra_cfg = HydraConfig.get()
+    searchpath = list(hydra_cfg.searchpath)
+    given = [f"hydra.searchpath={_override_value(searchpath)}"] if searchpath else []
+    given.append(f"data={hydra_cfg.runtime.choices['data']}")
+    if GlobalHydra.instance().is_initialized():  # in an app: its config sources
+        reference = compose(config_name, overrides=given).data
+    else:  # (a config composed and set outside an app)
+        with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+            reference = compose(config_name, overrides=given).data
+    given[:0] = [f"--config-dir={source.path}" for source in hydra_cfg.runtime.config_sources
+                 if source.provider == "command-line"]
+    ours, theirs = (_leaves(OmegaConf.to_container(c, resolve=True)) for c in (cfg.data, reference))
+    ours_raw, theirs_raw = (_leaves(OmegaConf.to_container(c)) for c in (cfg.data, reference))
+    for key, value in ours.items():
+        if key not in theirs:
+            given.append(f"+data.{key}={_override_value(value)}")
+        elif ours_raw.get(key) != theirs_raw.get(key) and value != theirs[key]:
+            given.append(f"data.{key}={_override_value(value)}")
+    return given + [f"~data.{key}" for key in theirs if key not in ours]
+
+
+def _leaves(node: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested dict's values by dotted key (lists and empty dicts are values)."""
+    out = {}
+    for key, value in node.items():
+        if isinstance(value, dict) and value:
+            out.update(_leaves(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _override_value(value: Any) -> str:
+    """A config value in Hydra's override grammar (lists and dicts nested)."""
+    if isinstance(value, list):
+        return "[" + ",".join(map(_override_value, value)) + "]"
+    if isinstance(value, dict):
+        return "{" + ",".join(f"{k}:{_override_value(v)}" for k, v in value.items()) + "}"
+    return element(value)
