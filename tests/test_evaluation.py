@@ -411,6 +411,21 @@ def test_compare_two_runs_makes_one_table_and_shared_figures(tiny_run, make_cfg,
                             "at least 3 observations") for r in rows)
 
 
+def test_only_too_few_observations_become_a_dash_in_the_robustness_table(tiny_run, make_cfg,
+                                                                         monkeypatch):
+    """Any ValueError of a model had become a dash with its message: a fault of the model
+    or the data passed for a query's limit."""
+    from tvae.eval import robustness_table
+
+    def fail(*args, **kwargs):
+        raise ValueError("a fault, not a query's limit")
+
+    cfg = make_cfg(config_name="compare")
+    monkeypatch.setattr(ev, "forecast_flights", fail)
+    with pytest.raises(ValueError, match="a fault, not a query's limit"):
+        robustness_table({"tvae": tiny_run["ckpt"]}, [], [(0.5, 0.0)], cfg)
+
+
 def test_unknown_model_references_are_clear_errors(make_cfg, tmp_path):
     cfg = make_cfg("run_id=0123456789abcdef", *_eval_overrides(tmp_path), config_name="eval")
     with pytest.raises(ValueError, match="neither a checkpoint file nor an MLflow run id"):

@@ -24,7 +24,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from tvae import metrics, scoring
 from tvae.checkpoint import read_checkpoint
 from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
-from tvae.forecaster import DataSpec, flight_arrays
+from tvae.forecaster import DataSpec, TooFewObservationsError, flight_arrays
 from tvae.heldout import SeenFlightsError, check_unseen, run_split
 from tvae.predictor import Predictor, load_predictor
 from tvae.query import check_count, check_counts, check_seed
@@ -447,7 +447,7 @@ def robustness_table(models: dict[str, str], flights, rows: list[tuple[float, fl
     """Mean future error given n_given observations when those are corrupted: one row per
     (missing rate, outlier rate) of `rows`, one column per model; a model that cannot
     predict some flight from what is left of its observations (the ball model needs 3) gets
-    "–" there and a note saying why."""
+    "–" there and a note saying why; any other error ends the comparison."""
     names = list(models)
     predictors = {n: load_predictor(resolve_model(models[n], cfg.tracking_uri)[0]) for n in names}
     lines = ["| dropped given obs | outliers in given obs | " + " | ".join(names) + " |",
@@ -460,7 +460,7 @@ def robustness_table(models: dict[str, str], flights, rows: list[tuple[float, fl
                 s = metrics.forecast_flights(predictors[n], flights, cfg.n_given, cfg.n_samples,
                                              cfg.seed, missing_rate=missing,
                                              outlier_rate=outliers)
-            except ValueError as exc:
+            except TooFewObservationsError as exc:
                 cells.append("–")
                 notes.append(f"–: {n} at {missing:.0%} dropped, {outliers:.0%} outliers: {exc}")
                 continue

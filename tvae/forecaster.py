@@ -144,6 +144,11 @@ class ForecasterConfig:
         return DataSpec(self.n_steps, self.dim, self.dt, self.loc, self.scale)
 
 
+class TooFewObservationsError(ValueError):
+    """A query with fewer given observations than the model predicts from
+    (`Forecaster.min_observations`): the query's limit, not a fault of the model or data."""
+
+
 class Forecaster(Protocol):
     """The protocol every forecaster module follows (TVAE, LSTM, physics)."""
 

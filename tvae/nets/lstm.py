@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from tvae.forecaster import ForecasterConfig, sampled_steps
+from tvae.forecaster import ForecasterConfig, TooFewObservationsError, sampled_steps
 from tvae.nets.common import Standardizer, gaussian_nll
 from tvae.streams import FreshStream, torch_stream
 
@@ -115,8 +115,8 @@ class RecurrentForecaster(nn.Module):
         batch, T = mask.shape
         n_out = sampled_steps(n_steps, T)
         if not mask.any(1).all():
-            raise ValueError("the LSTM needs at least 1 observation: it predicts each step "
-                             "from the ones before")
+            raise TooFewObservationsError("the LSTM needs at least 1 observation: it predicts "
+                                          "each step from the ones before")
         steps = torch.arange(T, device=mask.device)
         last = torch.where(mask, steps, -1).max(dim=1).values.repeat(n_samples)  # (S·B,)
         x = self._shifted_inputs(values, mask).repeat(n_samples, 1, 1)  # (S·B, T, F)

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from tvae.forecaster import ForecasterConfig, sampled_steps
+from tvae.forecaster import ForecasterConfig, TooFewObservationsError, sampled_steps
 from tvae.nets.common import gaussian_nll
 from tvae.physics.ball import BallPhysics
 from tvae.physics.fit import (
@@ -231,7 +231,7 @@ class PhysicsForecaster(nn.Module):
 
     def _posteriors(self, values: torch.Tensor, mask: torch.Tensor) -> _Posteriors:
         """Per trajectory, the polynomial posterior of its fit window (ValueError when it has
-        fewer observations than the fit needs)."""
+        fewer observations than the fit needs: TooFewObservationsError)."""
         vals, msk = values.detach().double().cpu().numpy(), mask.cpu().numpy()
         batch, T = msk.shape
         starts = np.empty(batch, dtype=np.int64)
@@ -242,7 +242,7 @@ class PhysicsForecaster(nn.Module):
         for b in range(batch):
             idx = np.flatnonzero(msk[b])
             if len(idx) < self.min_observations:
-                raise ValueError(
+                raise TooFewObservationsError(
                     f"the physics model needs at least {self.min_observations} observations "
                     f"(polynomial degree {self.degree} + 1), got {len(idx)}"
                 )
