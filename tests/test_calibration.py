@@ -96,7 +96,7 @@ def test_both_starts_find_the_same_temperature(tiny_run, val_flights, tmp_path):
     assert results[0].temperature == pytest.approx(results[1].temperature, rel=0.01)
     # repeats=2 pools two seeds' draws (as many points each): the mean of their coverages
     out = tmp_path / f"{OVER}.out"
-    pooled = (_coverage(out, val_flights, 0) + _coverage(out, val_flights, 100_003)) / 2
+    pooled = (_coverage(out, val_flights, 0) + _coverage(out, val_flights, 1)) / 2
     assert results[0].after == pytest.approx(pooled)
     assert abs(results[0].after - NOMINAL) < TOLERANCE
 

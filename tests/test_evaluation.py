@@ -127,6 +127,27 @@ def test_forecast_flights_and_curves_on_an_exact_model():
         ev.forecast_flights(p, _line_flights(), n_given=50, n_samples=4)
 
 
+def test_every_flight_gets_its_own_draws_whatever_the_batch(predictor):
+    """One seed per batch had given every flight of it the same latent draws: their
+    Monte-Carlo errors moved together, and a bootstrap over flights left that spread out."""
+    from datamodules.simulator import BallSimulator
+
+    sim = BallSimulator().simulate(5, seed=3)
+    flights = [(f.times, f.positions) for f in sim] + [(sim[0].times, sim[0].positions)]
+
+    def forecasts(batch_size):
+        return {i: f.samples for i, f, _, _ in ev.forecast_usable(
+            predictor, ev.usable_flights(flights, predictor.horizon, 20), 20, 8, seed=4,
+            batch_size=batch_size)}
+
+    together, apart = forecasts(64), forecasts(2)
+    for i in together:  # the same forecast of a flight whatever batch it was in
+        np.testing.assert_allclose(together[i], apart[i], rtol=1e-5, atol=1e-5)
+    # the same flight twice: its own draws each time (its index), not the batch's
+    assert not np.allclose(together[0], together[5], atol=1e-3)
+    assert ev.flight_seeds(4, [0, 5]) != ev.flight_seeds(5, [0, 5])
+
+
 @pytest.mark.parametrize("camera", ["dropped frames", "faster than the grid"])
 def test_the_horizon_end_and_the_curve_are_counted_in_time(make_cfg, camera):
     """The n given observations need not fill the first n grid steps: with frames dropped

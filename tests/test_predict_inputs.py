@@ -150,6 +150,25 @@ def test_a_trajectorys_samples_depend_on_the_seed_and_itself_only(predictor, fli
         np.testing.assert_allclose(f.samples, alone.samples, rtol=1e-5, atol=1e-5)
     unseeded = p.predict(*queries[0], n_samples=6)
     assert not np.allclose(unseeded.samples, batch[0].samples)
+    # one seed per trajectory: each its own draws, those of predicting it alone with its seed
+    own = p.predict_batch(*zip(*queries, strict=True), n_samples=6, seed=[5, 6, 7])
+    for f, q, s in zip(own, queries, [5, 6, 7], strict=True):
+        alone = p.predict(*q, n_samples=6, seed=s)
+        np.testing.assert_allclose(f.samples, alone.samples, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(own[0].samples, batch[0].samples)  # seed 5 both times
+    assert not np.allclose(own[1].samples, batch[1].samples)
+
+
+@pytest.mark.parametrize("seed, error, match", [
+    ([1, 2], ValueError, r"seed has 2 entries for 3 trajectories"),
+    ([1, -2, 3], ValueError, r"seed\[1\] must be in \[0, 18446744073709551615\], got -2"),
+    ([1, 2.5, 3], TypeError, r"seed\[1\] must be an integer, got float"),
+    (2.5, TypeError, r"seed must be an integer, got float"),
+])
+def test_bad_batch_seeds_are_named(predictor, flight, seed, error, match):
+    times, obs = flight
+    with pytest.raises(error, match=match):
+        predictor.predict_batch([times[:10]] * 3, [obs[:10]] * 3, [times[10:12]] * 3, seed=seed)
 
 
 def test_forecast_times_are_a_copy(predictor, flight):

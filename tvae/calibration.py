@@ -8,9 +8,10 @@ the validation flights, pooled over several numbers of given observations. The s
 fixed seeds (common random numbers), so coverage is a step function of τ, increasing over the
 useful range (not always far outside it: a very wide latent spread can decode to trajectories
 whose sample mean moves away); a bracket around nominal is found by doubling or halving τ, then
-bisected in log τ. A seeded batch gives every flight the same draws, so one seed's 30 draws
-shift the coverage of all flights together (by ~2 points on the MPI flights): the coverage is
-pooled over `repeats` seeds, aiming at its expectation over draws. A calibrated checkpoint is
+bisected in log τ. Every flight gets its own draws (`tvae.metrics.flight_seeds`), and the
+coverage is pooled over `repeats` seeds, aiming at its expectation over draws (with one
+seed's draws for every flight, they had shifted the coverage of all flights together, by ~2
+points on the MPI flights). A calibrated checkpoint is
 the same checkpoint with that one number of its config changed.
 
     tvae-calibrate ckpt=outputs/train/<run>/checkpoints/best.ckpt [out=<path>] [data=real ...]
@@ -108,8 +109,7 @@ class _Coverage:
         self.n_samples, self.repeats = int(n_samples), int(repeats)
         if self.repeats < 1:
             raise CalibrationError(f"calibration.repeats must be at least 1, got {repeats}")
-        # seeds far apart: forecast_usable seeds its batches of 64 flights seed, seed + 64, ...
-        self.seeds = [int(seed) + 100_003 * r for r in range(self.repeats)]
+        self.seeds = [int(seed) + r for r in range(self.repeats)]  # (each flight its own draws)
         probe = self.predictor(float(config[KEY]))
         usable = metrics.usable_lengths(flights, probe.horizon)
         longest = max(usable, default=0)

@@ -20,6 +20,8 @@ from typing import Any, ClassVar, Protocol, get_args, get_origin, get_type_hints
 import numpy as np
 import torch
 
+from tvae.streams import Seeded
+
 # kind → (module, class); imported on first use so that loading one kind needs only its code
 KINDS: dict[str, tuple[str, str]] = {
     "tvae": ("tvae.nets.tvae", "TrajectoryVAE"),
@@ -157,14 +159,15 @@ class Forecaster(Protocol):
     min_observations: int  # fewest given observations it can predict from
 
     def sample(self, values: torch.Tensor, mask: torch.Tensor, n_samples: int,
-               generator: torch.Generator | None = None,
+               generator: Seeded | None = None,
                n_steps: int | None = None) -> torch.Tensor:
         """Trajectories given the past on the grid: (B, T, D) metres + (B, T) mask →
         (S, B, T, D) metres, or only their first `n_steps` ≤ T steps (S, B, n_steps, D), equal to
-        those of the whole grid: recursive models stop there. With a `generator`, every
-        trajectory of the batch gets the same random draws (common random numbers): a
-        trajectory's samples then depend on the generator's state and that trajectory only,
-        not on the rest of the batch."""
+        those of the whole grid: recursive models stop there. With one `generator`, every
+        trajectory of the batch gets the same random draws (common random numbers); with one
+        generator per trajectory (a sequence), each its own, those its generator gives a
+        batch of one. Seeded, a trajectory's samples depend on its generator's state and that
+        trajectory only, not on the rest of the batch (`tvae.streams.batch_normal`)."""
         ...
 
     def loss_terms(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -12,7 +12,9 @@ query needs; the recursive ones (LSTM, ball flight) stop after the last of them.
 
 Reproducibility: with `seed`, a trajectory's samples depend on the seed and that trajectory
 only, so `predict_batch(..., seed=s)[i]` equals `predict(..., seed=s)` for trajectory i (to
-float32 rounding: a batch's products may round differently).
+float32 rounding: a batch's products may round differently), and with one seed per trajectory
+`predict_batch(..., seed=[s_0, s_1, ...])[i]` equals `predict(..., seed=s_i)`: each trajectory
+its own draws, as evaluation gives every flight (`tvae.metrics.flight_seeds`).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from tvae.checkpoint import FORMAT_KEY, read_checkpoint
 from tvae.forecast import Forecast
 from tvae.forecaster import build_forecaster
 from tvae.query import GridQuery, QueryChecker, check_count, check_seed
-from tvae.streams import torch_stream
+from tvae.streams import batch_normal, torch_stream
 
 if TYPE_CHECKING:
     from tvae.streaming import Session
@@ -101,9 +103,10 @@ class Predictor:
         pred_times: Sequence[Any],
         n_samples: int = 30,
         t_start: Sequence[float | None] | None = None,
-        seed: int | None = None,
+        seed: int | Sequence[int] | None = None,
     ) -> list[Forecast]:
-        """Predict many trajectories in one forward pass; arguments are per-trajectory lists."""
+        """Predict many trajectories in one forward pass; arguments are per-trajectory lists.
+        `seed`: one for all trajectories (each gets the same draws), or one per trajectory."""
         for name, arg in (("times", times), ("obs", obs), ("pred_times", pred_times),
                           ("t_start", [] if t_start is None else t_start)):
             if isinstance(arg, str | bytes) or not hasattr(arg, "__len__") or \
@@ -125,7 +128,7 @@ class Predictor:
             self.checker.query(t, y, q, s, f"trajectory {i}: " if len(times) > 1 else "")
             for i, (t, y, q, s) in enumerate(zip(times, obs, pred_times, starts, strict=True))
         ]
-        return self.forecast(queries, n_samples, check_seed(seed))
+        return self.forecast(queries, n_samples, _batch_seed(seed, len(queries)))
 
     def session(self, t_start: float) -> Session:
         """A streaming session for one trajectory starting at `t_start` (`tvae.streaming`)."""
@@ -134,11 +137,13 @@ class Predictor:
         return Session(self, t_start)
 
     # --- sampling --------------------------------------------------------------------------------
-    def forecast(self, queries: list[GridQuery], n_samples: int, seed: int | None,
+    def forecast(self, queries: list[GridQuery], n_samples: int,
+                 seed: int | tuple[int, ...] | None,
                  pre: tuple[Any, torch.Tensor] | None = None) -> list[Forecast]:
         """Forecasts for checked queries: sample the needed grid steps, interpolate, check.
-        `pre`: a streaming session's TVAE sampler and the first-layer pre-activations it
-        computed with it (the rest of the path must be that sampler's too)."""
+        `seed`: checked, one for all queries or one per query (`predict_batch`). `pre`: a
+        streaming session's TVAE sampler and the first-layer pre-activations it computed with
+        it (the rest of the path must be that sampler's too)."""
         positions = n_samples * sum(len(q.pred_times) for q in queries)
         if positions > MAX_POSITIONS:
             raise ValueError(f"n_samples = {n_samples} at {positions // n_samples} prediction "
@@ -172,20 +177,25 @@ class Predictor:
         return self._sampler
 
     def _sample(self, sampler: Any, values: torch.Tensor, mask: torch.Tensor,
-                steps: np.ndarray, n_samples: int, seed: int | None,
+                steps: np.ndarray, n_samples: int, seed: int | tuple[int, ...] | None,
                 span: tuple[int, int] | None = None,
                 pre: tuple[Any, torch.Tensor] | None = None) -> torch.Tensor:
         """(B, T, D) metres + (B, T) mask → samples (S, B, R, D) metres at grid `steps` (R,).
 
         Latent-noise models get their standard-normal draws here (and their physics anchor's
-        blend, `tvae.anchor`), other kinds draw their own; seeded, every trajectory gets the
-        same draws, so that its samples do not depend on the batch.
+        blend, `tvae.anchor`), other kinds draw their own; seeded with one seed, every
+        trajectory gets the same draws, with one seed per trajectory each its own, so that a
+        trajectory's samples do not depend on the batch.
         """
-        batch = len(values)
-        gen = self._fresh.get() if seed is None else self._seeded.manual_seed(seed)
+        if seed is None:
+            gen = None
+        elif isinstance(seed, int):
+            gen = self._seeded.manual_seed(seed)
+        else:  # the generators are drawn from later, one each: not one re-seeded object
+            gen = [torch.Generator(device=self.device).manual_seed(s) for s in seed]
         if sampler is not None:
-            shape = (n_samples, batch if seed is None else 1, sampler.latent_dim)
-            eps = torch.randn(shape, generator=gen, device=self.device).expand(-1, batch, -1)
+            eps = batch_normal((n_samples, len(values), sampler.latent_dim), gen, self.device,
+                               self._fresh.get())
             if pre is not None:
                 out = sampler.sample_latents(sampler.summarise(pre[1]), eps, steps)
             else:
@@ -193,8 +203,7 @@ class Predictor:
             anchor = getattr(self.forecaster, "anchor", None)
             return out if anchor is None else anchor.apply(out, values, mask, steps)
         # only up to the last step asked for: recursive models (LSTM, ball flight) stop there
-        grid = self.forecaster.sample(values, mask, n_samples, None if seed is None else gen,
-                                      int(steps[-1]) + 1)
+        grid = self.forecaster.sample(values, mask, n_samples, gen, int(steps[-1]) + 1)
         if steps[-1] - steps[0] + 1 == len(steps):  # a block of steps: a view, not a gather
             return grid[:, :, int(steps[0]): int(steps[-1]) + 1]
         return grid[:, :, torch.from_numpy(steps).to(self.device)]
@@ -207,6 +216,17 @@ class Predictor:
                 f"limit of {MAX_DRAWS} per call: ask for fewer samples or split the batch"
             )
         return n
+
+
+def _batch_seed(seed: Any, batch: int) -> int | tuple[int, ...] | None:
+    """predict_batch's `seed`, checked: None, one seed, or one per trajectory."""
+    if np.ndim(seed) == 0:  # (None too)
+        return check_seed(seed)
+    seeds = tuple(check_count(f"seed[{i}]", s, 0, 2**64 - 1) for i, s in enumerate(seed))
+    if len(seeds) != batch:
+        raise ValueError(f"seed has {len(seeds)} entries for {batch} trajectories: give one "
+                         f"seed, or one per trajectory")
+    return seeds
 
 
 def _read_steps(queries: list[GridQuery]) -> tuple[np.ndarray, tuple[int, int]]:

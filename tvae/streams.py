@@ -1,4 +1,5 @@
-"""Random streams for unseeded predictions: seeded from the OS once, not once per call.
+"""Random streams for unseeded predictions (seeded from the OS once, not once per call), and
+the standard-normal draws of a batch of trajectories, seeded or not (`batch_normal`).
 
 Seeding a generator from the OS costs more than drawing a small prediction's noise, so
 unseeded calls continue one stream. A stream must not be shared by accident, though: a
@@ -11,13 +12,17 @@ from __future__ import annotations
 
 import functools
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Generic, TypeVar
 
 import numpy as np
 import torch
 
 G = TypeVar("G")
+
+# how a batch of trajectories is seeded: one generator for all (the same draws for every
+# trajectory), or one per trajectory (each its own draws)
+Seeded = torch.Generator | Sequence[torch.Generator]
 
 
 class FreshStream(Generic[G]):
@@ -53,3 +58,22 @@ def _os_seeded_generator(device: torch.device) -> torch.Generator:
     gen = torch.Generator(device=device)
     gen.seed()
     return gen
+
+
+def batch_normal(shape: tuple[int, ...], generator: Seeded | None, device: torch.device,
+                 fresh: torch.Generator | None = None) -> torch.Tensor:
+    """Standard-normal draws (S, B, ...) for B trajectories: with no generator independent
+    ones from `fresh` (None: torch's global generator); with one generator the same (S, 1, ...)
+    draws for every trajectory (a seeded batch's common random numbers); with one generator
+    per trajectory each trajectory's own, what its generator gives a batch of one. Either
+    way a seeded trajectory's draws do not depend on the rest of the batch."""
+    n_samples, batch, *tail = shape
+    if generator is None:
+        return torch.randn(shape, generator=fresh, device=device)
+    if isinstance(generator, torch.Generator):
+        return torch.randn((n_samples, 1, *tail), generator=generator,
+                           device=device).expand(shape)
+    if len(generator) != batch:
+        raise ValueError(f"need one generator per trajectory, got {len(generator)} for {batch}")
+    return torch.cat([torch.randn((n_samples, 1, *tail), generator=g, device=device)
+                      for g in generator], dim=1)

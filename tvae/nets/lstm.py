@@ -19,7 +19,7 @@ from torch import nn
 
 from tvae.forecaster import ForecasterConfig, TooFewObservationsError, sampled_steps
 from tvae.nets.common import Standardizer, gaussian_nll
-from tvae.streams import FreshStream, torch_stream
+from tvae.streams import FreshStream, Seeded, batch_normal, torch_stream
 
 CELL_ROWS = 512  # up to this many rows (samples × trajectories), recursion steps by cells
 
@@ -100,7 +100,7 @@ class RecurrentForecaster(nn.Module):
         values: torch.Tensor,
         mask: torch.Tensor,
         n_samples: int,
-        generator: torch.Generator | None = None,
+        generator: Seeded | None = None,
         n_steps: int | None = None,
     ) -> torch.Tensor:
         """(B, T, D) + (B, T) given past → (S, B, T, D) recursive roll-outs in data units, or
@@ -110,7 +110,8 @@ class RecurrentForecaster(nn.Module):
         Up to a trajectory's last given step its inputs are as in training (observations, or
         zeros with flag 0 where missing); after it, each step's sample is the next input.
         Steps whose inputs are all known are run in one LSTM call, the rest one step at a time.
-        With a generator every trajectory gets the same step noise (see `Forecaster.sample`).
+        Seeded, every trajectory gets the same step noise, or its own with one generator per
+        trajectory (see `Forecaster.sample`).
         """
         batch, T = mask.shape
         n_out = sampled_steps(n_steps, T)
@@ -120,13 +121,13 @@ class RecurrentForecaster(nn.Module):
         steps = torch.arange(T, device=mask.device)
         last = torch.where(mask, steps, -1).max(dim=1).values.repeat(n_samples)  # (S·B,)
         x = self._shifted_inputs(values, mask).repeat(n_samples, 1, 1)  # (S·B, T, F)
-        shared = 1 if generator is not None else batch
+        fresh = None
         if generator is None:
             if x.device not in self._streams:
                 self._streams[x.device] = torch_stream(x.device)
-            generator = self._streams[x.device].get()
-        eps = torch.randn((n_samples, shared, T, self.dim), generator=generator,
-                          device=x.device).expand(-1, batch, -1, -1).flatten(0, 1)  # (S·B, T, D)
+            fresh = self._streams[x.device].get()
+        eps = batch_normal((n_samples, batch, T, self.dim), generator, x.device,
+                           fresh).flatten(0, 1)  # (S·B, T, D)
         noise = torch.exp(0.5 * self.log_noise) * eps
         out = torch.empty(x.shape[0], T, self.dim, device=x.device)  # (S·B, T, D)
         known = min(int(last.min()) + 2, T)  # inputs of steps < known need no feedback

@@ -15,6 +15,7 @@ from torch import nn
 from tvae.forecaster import ForecasterConfig, sampled_steps
 from tvae.nets.common import Standardizer, gaussian_nll, mlp
 from tvae.nets.tvae_sampler import LOGVAR_MAX, TVAESampler
+from tvae.streams import Seeded, batch_normal
 
 
 @dataclass(frozen=True)
@@ -189,19 +190,18 @@ class TrajectoryVAE(nn.Module):
         values: torch.Tensor,
         mask: torch.Tensor,
         n_samples: int,
-        generator: torch.Generator | None = None,
+        generator: Seeded | None = None,
         n_steps: int | None = None,
     ) -> torch.Tensor:
         """Trajectories drawn given the past: (B, T, D) + (B, T) → (S, B, T, D) in metres
         (the first `n_steps` steps only when given).
 
         Encodes the past once, draws S latents and decodes them in one batch; a physics
-        anchor then moves each trajectory's samples to the blended mean. With a generator
-        every trajectory gets the same standard-normal draws (see `Forecaster.sample`).
+        anchor then moves each trajectory's samples to the blended mean. Seeded, every
+        trajectory gets the same standard-normal draws, or its own with one generator per
+        trajectory (see `Forecaster.sample`).
         """
-        shared = 1 if generator is not None else len(values)
-        eps = torch.randn((n_samples, shared, self.latent_dim), generator=generator,
-                          device=values.device).expand(-1, len(values), -1)
+        eps = batch_normal((n_samples, len(values), self.latent_dim), generator, values.device)
         samples = self.sampler().sample_steps(values, mask.bool(), eps)
         if self.anchor is not None:
             samples = self.anchor.apply(samples, values, mask)

@@ -23,7 +23,7 @@ from tvae.physics.fit import (
     fit_ball_physics,
     powers,
 )
-from tvae.streams import numpy_stream
+from tvae.streams import Seeded, numpy_stream
 
 # the integrator's default step (s): ~2e-5 m from the step-by-step solution at 100 and 180 Hz
 # (RK4 with quintic Hermite interpolation between steps, see `BallPhysics.integrate`)
@@ -207,16 +207,15 @@ class PhysicsForecaster(nn.Module):
         return k, bool(k < len(z) - 2 and smooth[k + 1:].max() - smooth[k] > margin)
 
     def sample(self, values: torch.Tensor, mask: torch.Tensor, n_samples: int,
-               generator: torch.Generator | None = None,
+               generator: Seeded | None = None,
                n_steps: int | None = None) -> torch.Tensor:
         """(B, T, 3) + (B, T) → (S, B, n_steps or T, 3) in data units: the ball flies only as
-        far as asked. With a generator every trajectory's posterior draws start from the same
-        seed (see `Forecaster.sample`)."""
-        seed = None if generator is None else int(torch.randint(
-            2**62, (1,), generator=generator, device=generator.device))
+        far as asked. Seeded, every trajectory's posterior draws start from the same seed, or
+        from its own with one generator per trajectory (see `Forecaster.sample`)."""
         fit = self._posteriors(values, mask)
+        seeds = _numpy_seeds(generator, len(values))
         coefs = []
-        for mean, chol in zip(fit.mean, fit.chol, strict=True):
+        for mean, chol, seed in zip(fit.mean, fit.chol, seeds, strict=True):
             rng = self._rng.get() if seed is None else np.random.default_rng(seed)
             coefs.append(draw_coefficients(mean, chol, n_samples, rng))  # (S, k+1, 3)
         out = self._fly(np.stack(coefs, axis=1), fit, n_steps, np.float32)  # (S, B, T', 3)
@@ -284,6 +283,21 @@ class PhysicsForecaster(nn.Module):
                     before = powers(grid_t[:s] - grid_t[s], self.degree) @ coef[:, b]
                     out[:, b, :s] = before[:, :n]
         return out
+
+
+def _numpy_seeds(generator: Seeded | None, batch: int) -> list[int | None]:
+    """A numpy seed per trajectory drawn from torch's generator(s) (None: unseeded): one for
+    all trajectories from one generator, each its own from one generator per trajectory."""
+    def draw(g: torch.Generator) -> int:
+        return int(torch.randint(2**62, (1,), generator=g, device=g.device))
+
+    if generator is None:
+        return [None] * batch
+    if isinstance(generator, torch.Generator):
+        return [draw(generator)] * batch
+    if len(generator) != batch:
+        raise ValueError(f"need one generator per trajectory, got {len(generator)} for {batch}")
+    return [draw(g) for g in generator]
 
 
 @dataclass(frozen=True)
