@@ -21,7 +21,7 @@ from omegaconf import OmegaConf
 from optuna.distributions import CategoricalDistribution, FloatDistribution, IntDistribution
 from optuna.trial import TrialState, create_trial
 
-from hydra_plugins.tvae_sweeper.space import SearchSpace, element
+from hydra_plugins.tvae_sweeper.space import SearchSpace
 from hydra_plugins.tvae_sweeper.sweeper import (
     SETUP_ATTR,
     TvaeSweeper,
@@ -34,7 +34,7 @@ from hydra_plugins.tvae_sweeper.sweeper import (
 )
 from tvae.checkpoint import read_checkpoint
 from tvae.sweep_job import LAST_CHECKPOINT, SweepTrial, data_arguments, prediction_flops
-from tvae.sweeps import StudyConfig, experimental_ok, summary
+from tvae.sweeps import StudyConfig, SweepError, element, experimental_ok, summary
 from tvae.sweeps import main as sweeps_main
 
 SEARCHPATH = f"hydra.searchpath=[file://{Path(__file__).resolve().parent}/conf]"
@@ -68,11 +68,23 @@ def test_a_value_reads_back_unchanged_as_an_override(value):
     ({"a": "tag(log, range(1, 100, 10))"}, "needs integers with step 1"),
     ({"a": "tag(log, choice(1, 2))"}, r"needs range\(\) or interval\(\)"),
     ({"a": "range(5, 1)"}, "the range is empty"),
+    # Optuna's and Python's own refusals had been tracebacks naming no entry
+    ({"a": "interval(1.0, 0.5)"}, r"`low <= high` must hold"),
+    ({"a": "tag(log, interval(0.0, 1.0))"}, r"`low > 0` must hold for `log=True`"),
+    ({"a": "tag(log, range(0, 8))"}, r"`low >= 1` must hold for `log=True`"),
+    ({"a": "range(1, 5, 0)"}, "must not be zero"),
 ])
 def test_bad_sweeps_are_refused_naming_the_entry(params, message):
-    with pytest.raises(ValueError, match=message) as err:
+    with pytest.raises(SweepError, match=message) as err:
         SearchSpace.parse(params, [])
     assert "a=" in str(err.value)
+
+
+@pytest.mark.parametrize("value", [[1, 2], {"x": 1}])
+def test_a_params_value_that_is_no_override_is_named(value):
+    with pytest.raises(SweepError, match=r"hydra.sweeper.params.a: .* only null, bool, int, "
+                                         r"float and str values can be swept"):
+        SearchSpace.parse({"a": value}, [])
 
 
 def _sweeper(**changes) -> TvaeSweeper:
@@ -261,10 +273,10 @@ def test_a_freed_slot_takes_the_next_job_at_once(tmp_path):
     sleeper = [sys.executable, "-c", "import sys, time; time.sleep(float(sys.argv[1][2:]))"]
     slots = _Processes(sleeper, tmp_path, [], n_jobs=2)
     start = time.monotonic()
-    slots.start(0, number=0, overrides=["s=3"])
-    slots.start(1, number=1, overrides=["s=0.1"])
+    slots.start(0, overrides=["s=3"])
+    slots.start(1, overrides=["s=0.1"])
     assert slots.wait() == [(1, None)]  # the short job, not a batch of both
-    slots.start(2, number=2, overrides=["s=0.1"])
+    slots.start(2, overrides=["s=0.1"])
     assert slots.wait() == [(2, None)] and time.monotonic() - start < 2.5
     assert slots.wait() == [(0, None)] and time.monotonic() - start >= 3
     assert (tmp_path / "2" / "job.out").is_file()
@@ -339,7 +351,7 @@ def test_a_slot_job_killed_by_a_signal_ends_its_run_failed_and_is_retried(tmp_pa
     sweeper, storage, study, client, run_id = _trial_with_run(tmp_path, mlflow_uri,
                                                              max_retries=1)
     slots = _Processes([sys.executable, "-c", "import time; time.sleep(60)"], tmp_path, [], 2)
-    slots.start(0, number=0, overrides=[])
+    slots.start(0, overrides=[])
     slots.running[0][0].send_signal(signal.SIGKILL)
     assert slots.wait() == [(0, signal.SIGKILL)]
     assert sweeper._settle(study, storage, 0, signal.SIGKILL) == (TrialState.FAIL, True)
@@ -443,7 +455,7 @@ def test_a_job_that_exits_without_telling_is_failed_and_not_retried(tmp_path, ti
     sweeper, storage, study, client, run_id = _trial_with_run(tmp_path, mlflow_uri,
                                                              max_retries=1)
     slots = _Processes([sys.executable, "-c", "raise SystemExit(3)"], tmp_path, [], 2)
-    slots.start(0, number=0, overrides=[])
+    slots.start(0, overrides=[])
     assert slots.wait() == [(0, None)]
     assert sweeper._settle(study, storage, 0, None) == (TrialState.FAIL, False)
     assert [t.state for t in study.trials] == [TrialState.FAIL]

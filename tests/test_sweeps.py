@@ -193,6 +193,41 @@ def test_a_killed_worker_a_rerun_with_pruning_and_the_retrain_command(
     assert OmegaConf.to_container(evaluated.data, resolve=True) == logged["data"]
 
 
+def test_a_study_continued_in_its_sweep_folder_keeps_each_trials_checkpoint(
+        tmp_path, monkeypatch, mlflow_uri):
+    """Job folders were numbered per invocation: the second sweep trained trial 1 in trial 0's
+    folder, whose recorded checkpoint then held trial 1's model. Also: the retrain command
+    had kept `${sweep_trial}` (no such key in a single run), and the evaluate command an
+    unquoted checkpoint path (a comma in it read as a sweep)."""
+    from tvae.checkpoint import read_checkpoint
+
+    storage = f"sqlite:///{tmp_path}/optuna.db"
+    study = optuna.create_study(study_name="hopeless", storage=storage)
+    study.enqueue_trial(LEARNS)
+    study.enqueue_trial(LEARNS)
+    for _ in range(2):
+        sweep_here(monkeypatch, tmp_path, "hparams_search=hopeless", TEST_SWEEPS,
+                   *job(mlflow_uri, "sweep_continued"), f"hydra.sweeper.storage={storage}",
+                   "hydra.sweeper.n_trials=1", "data.seed=${sweep_trial}",
+                   f"hydra.sweep.dir='{tmp_path}/a,b'")
+    trials = optuna.load_study(study_name="hopeless", storage=storage).trials
+    assert [t.state for t in trials] == [TrialState.COMPLETE] * 2
+    check_runs(trials, runs_by_trial(mlflow_uri, "sweep_continued"))
+    for t in trials:  # each in its trial's folder, holding that trial's model
+        assert Path(t.user_attrs["checkpoint"]).parent == tmp_path / f"a,b/{t.number}/checkpoints"
+        assert read_checkpoint(t.user_attrs["checkpoint"])["mlflow_run_id"] == \
+            t.user_attrs["mlflow_run_id"]
+    command = shlex.split(retrain_command(trials[1]))
+    assert compose_config(tmp_path, command[1:]).data.seed == 1
+    text = summary(optuna.load_study(study_name="hopeless", storage=storage))
+    line = next(x for x in text.splitlines() if x.strip().startswith("evaluate:"))
+    command = shlex.split(line.split(":", 1)[1])
+    best = min(trials, key=lambda t: t.value)
+    evaluated = compose_config(tmp_path, command[1:], config_name="eval")
+    assert evaluated.ckpt == best.user_attrs["checkpoint"]
+    assert evaluated.data.seed == best.number
+
+
 def test_a_study_at_its_cap_retries_a_dead_workers_trial_instead_of_counting_it(
         tmp_path, monkeypatch, mlflow_uri):
     """max_trials_total counts RUNNING trials; a dead worker's trial stays RUNNING until a

@@ -28,11 +28,17 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from optuna.trial import TrialState
 
 from hydra_plugins.tvae_sweeper.config import TvaeSweeperConf
-from hydra_plugins.tvae_sweeper.space import element
 from tvae.checkpoint import read_checkpoint
 from tvae.config import CONFIG_DIR
 from tvae.heldout import SplitChangedError
-from tvae.sweeps import DATA_ARGUMENTS, STATES, Heartbeat, StudyConfig, make_pruner
+from tvae.sweeps import (
+    DATA_ARGUMENTS,
+    STATES,
+    Heartbeat,
+    StudyConfig,
+    element,
+    make_pruner,
+)
 
 log = logging.getLogger(__name__)
 LAST_CHECKPOINT = "last_checkpoint"  # the trial's user attribute: where its job's last.ckpt is

@@ -26,7 +26,8 @@ from pathlib import Path
 from typing import Any
 
 import optuna
-from hydra.errors import CompactHydraException
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.errors import CompactHydraException, HydraException
 from hydra.utils import instantiate
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
@@ -40,6 +41,8 @@ SCHEMA_ATTEMPTS = 5  # workers starting together on a new database server
 STATES = {TrialState.COMPLETE: "complete", TrialState.PRUNED: "pruned",
           TrialState.FAIL: "failed", TrialState.RUNNING: "running", TrialState.WAITING: "waiting"}
 DATA_ARGUMENTS = "data_arguments"  # a trial's user attribute: tvae-eval's arguments for its data
+TRIAL_NUMBER = "${sweep_trial}"  # the job config's reference to its trial's number
+OVERRIDES = OverridesParser.create()  # Hydra's override grammar
 
 
 class SweepError(CompactHydraException, ValueError):
@@ -217,13 +220,33 @@ def make_pruner(config: Mapping[str, Any] | None) -> optuna.pruners.BasePruner:
     return instantiate(config) if config else optuna.pruners.NopPruner()
 
 
+def element(value: Any) -> str:
+    """A value as Hydra's override grammar reads it back unchanged (strings quoted only when
+    they would otherwise parse as something else, e.g. "1" or "true")."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        try:
+            if OVERRIDES.parse_override(f"k={value}").value() == value:
+                return value
+        except HydraException:
+            pass
+        return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
+    if isinstance(value, int | float):
+        return repr(value)
+    raise TypeError(f"{value!r}: only null, bool, int, float and str values can be swept")
+
+
 def retrain_command(trial: FrozenTrial) -> str | None:
     """`tvae-train` with every config flag and override of the trial's job (those of the sweep
-    invocation and the trial's parameters) as a single run; None for a trial without recorded
-    overrides."""
+    invocation and the trial's parameters) as a single run, `${sweep_trial}` replaced by the
+    trial's number (a single run has none); None for a trial without recorded overrides."""
     overrides = trial.user_attrs.get("overrides")
     if overrides is None:
         return None
+    overrides = [o.replace(TRIAL_NUMBER, str(trial.number)) for o in overrides]
     return shlex.join(["tvae-train", *overrides, "hydra.mode=RUN"])
 
 
@@ -264,7 +287,8 @@ def _describe(trial: FrozenTrial, names: list[str]) -> list[str]:
             o for o in trial.user_attrs.get("overrides") or []
             if o.lstrip("+~").split("=")[0].split(".")[0] == "data"]
         flags = [a for a in data if a.startswith("--")]  # before the overrides (argparse)
-        command = ["tvae-eval", *flags, f"ckpt={ckpt}", *(a for a in data if a not in flags)]
+        command = ["tvae-eval", *flags, f"ckpt={element(ckpt)}",
+                   *(a for a in data if a not in flags)]
         lines.append(f"  evaluate:   {shlex.join(command)}")
     return lines
 

@@ -8,9 +8,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import optuna
-from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import ChoiceSweep, IntervalSweep, Override, RangeSweep
-from hydra.errors import HydraException
 from optuna.distributions import (
     BaseDistribution,
     CategoricalDistribution,
@@ -18,9 +16,8 @@ from optuna.distributions import (
     IntDistribution,
 )
 
-from tvae.sweeps import SweepError
+from tvae.sweeps import OVERRIDES, SweepError, element
 
-_PARSER = OverridesParser.create()
 _CATEGORICAL = (type(None), bool, int, float, str)
 
 
@@ -37,14 +34,20 @@ class SearchSpace:
         replaces the file's entry for k; every other argument is passed to each job as is."""
         distributions: dict[str, BaseDistribution] = {}
         fixed: dict[str, str] = {}
-        entries = [f"{k}={element(v) if not isinstance(v, str) else v}" for k, v in params.items()]
+        entries = [f"{k}={v if isinstance(v, str) else _param_value(k, v)}"
+                   for k, v in params.items()]
         for line in [*entries, *arguments]:
-            override = _PARSER.parse_override(line)
+            override = OVERRIDES.parse_override(line)
             key = override.get_key_element()
             distributions.pop(key, None)
             fixed.pop(key, None)
             if override.is_sweep_override():
-                distributions[key] = _distribution(override)
+                try:  # Optuna's and Python's own checks (low <= high, log > 0, step 0)
+                    distributions[key] = _distribution(override)
+                except (ValueError, TypeError) as exc:
+                    if isinstance(exc, SweepError):
+                        raise
+                    raise SweepError(f"{line}: {exc}") from None
             else:
                 fixed[key] = line
         return cls(distributions, list(fixed.values()))
@@ -76,25 +79,6 @@ class SearchSpace:
         return [*self.fixed, *(f"{k}={element(v)}" for k, v in params.items())]
 
 
-def element(value: Any) -> str:
-    """A value as Hydra's override grammar reads it back unchanged (strings quoted only when
-    they would otherwise parse as something else, e.g. "1" or "true")."""
-    if value is None:
-        return "null"
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        try:
-            if _PARSER.parse_override(f"k={value}").value() == value:
-                return value
-        except HydraException:
-            pass
-        return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
-    if isinstance(value, int | float):
-        return repr(value)
-    raise TypeError(f"{value!r}: only null, bool, int, float and str values can be swept")
-
-
 def _distribution(override: Override) -> BaseDistribution:
     sweep = override.value()
     line = override.input_line
@@ -118,8 +102,15 @@ def _distribution(override: Override) -> BaseDistribution:
         if integers:
             return IntDistribution(low, high, log=log, step=step)
         return FloatDistribution(low, high, step=step)
-    if isinstance(sweep, IntervalSweep):
-        if isinstance(sweep.start, int) and isinstance(sweep.end, int):
-            return IntDistribution(sweep.start, sweep.end, log=log)
+    if isinstance(sweep, IntervalSweep):  # (Hydra reads its bounds as floats)
         return FloatDistribution(float(sweep.start), float(sweep.end), log=log)
     raise SweepError(f"{line}: use choice(), range() or interval() (with tag(log, ...)) to sweep")
+
+
+def _param_value(key: str, value: Any) -> str:
+    """A non-string `hydra.sweeper.params` value as an override value, or an error naming it."""
+    try:
+        return element(value)
+    except TypeError as exc:
+        raise SweepError(f"hydra.sweeper.params.{key}: {exc} (or a choice(), range() or "
+                         f"interval() string)") from None

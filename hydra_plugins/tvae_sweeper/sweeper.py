@@ -32,12 +32,13 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from optuna.trial import TrialState
 
-from hydra_plugins.tvae_sweeper.space import SearchSpace, element
+from hydra_plugins.tvae_sweeper.space import SearchSpace
 from tvae.config import CONFIG_DIR, SIGTERM_EXIT, TRAIN_CONFIG
 from tvae.sweeps import (
     Heartbeat,
     StudyConfig,
     SweepError,
+    element,
     experimental_ok,
     make_pruner,
     summary,
@@ -158,8 +159,7 @@ class TvaeSweeper(Sweeper):
                         heartbeat.add(in_flight[trial.number])
                         overrides = space.overrides(trial.params)
                         trial.set_user_attr("overrides", [*flags, *overrides, *hydra_overrides])
-                        jobs.start(asked, trial.number,
-                                   [*overrides, f"+sweep_trial={trial.number}"])
+                        jobs.start(trial.number, [*overrides, f"+sweep_trial={trial.number}"])
                         asked += 1
                     if not in_flight:
                         break
@@ -287,15 +287,17 @@ class TvaeSweeper(Sweeper):
 
 
 class _InProcess:
-    """Each job through Hydra's launcher, one at a time (the basic launcher runs it here)."""
+    """Each job through Hydra's launcher, one at a time (the basic launcher runs it here), as
+    job number `number`: its folder is the trial's (`hydra.sweep.subdir`, by default
+    `<sweep dir>/<trial number>`), never an earlier trial's of the same study."""
 
     def __init__(self, launcher: Launcher) -> None:
         self.launcher = launcher
         self.done: list[int] = []
 
-    def start(self, job_idx: int, number: int, overrides: list[str]) -> None:
+    def start(self, number: int, overrides: list[str]) -> None:
         try:
-            (ret,) = self.launcher.launch([overrides], initial_job_idx=job_idx)
+            (ret,) = self.launcher.launch([overrides], initial_job_idx=number)
             if ret.status == JobStatus.FAILED:
                 ret.return_value  # noqa: B018 - re-raises the job's exception
         except Exception as exc:
@@ -313,8 +315,9 @@ class _InProcess:
 
 class _Processes:
     """Each job in its own process, `program` (this one again) as a single run with the job's
-    overrides, up to n_jobs at once. `wait` returns as soon as any job ends, so that the freed
-    slot takes the next trial at once; each process gets its share of the CPU threads."""
+    overrides, up to n_jobs at once, in `<sweep dir>/<trial number>`. `wait` returns as soon as
+    any job ends, so that the freed slot takes the next trial at once; each process gets its
+    share of the CPU threads."""
 
     def __init__(self, program: list[str], sweep_dir: Path, hydra_overrides: list[str],
                  n_jobs: int) -> None:
@@ -325,15 +328,15 @@ class _Processes:
         self.env = {"OMP_NUM_THREADS": threads, **os.environ}
         self.running: dict[int, tuple[subprocess.Popen, Path]] = {}
 
-    def start(self, job_idx: int, number: int, overrides: list[str]) -> None:
-        job_dir = self.sweep_dir / str(job_idx)
+    def start(self, number: int, overrides: list[str]) -> None:
+        job_dir = self.sweep_dir / str(number)
         job_dir.mkdir(parents=True, exist_ok=True)
         command = [*self.program, *overrides, *self.hydra_overrides, "hydra.mode=RUN",
                    f"hydra.run.dir={element(str(job_dir))}"]
         output = job_dir / "job.out"
         with open(output, "w") as out:
             proc = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=self.env)
-        log.info("#%d (trial %d): %s  [output: %s]", job_idx, number, " ".join(overrides), output)
+        log.info("trial %d: %s  [output: %s]", number, " ".join(overrides), output)
         self.running[number] = (proc, output)
 
     def wait(self) -> list[tuple[int, int | None]]:
