@@ -55,6 +55,21 @@ def test_the_best_of_a_resumed_run_takes_each_epochs_last_value(tmp_path):
     assert client.get_run(run_id).data.metrics["best/val/loss"] == 1.0
 
 
+@pytest.mark.parametrize("values", [(float("nan"), 3.0, 2.0), (3.0, float("nan"), 2.0)])
+def test_an_epoch_that_scored_nan_is_never_the_best(tmp_path, values):
+    """Python's min() over values with a NaN had depended on their order (NaN first: NaN)."""
+    from types import SimpleNamespace
+
+    from tvae.run_summary import log_headline_metrics
+
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    run_id = client.create_run(client.create_experiment("e")).info.run_id
+    for step, value in enumerate(values):
+        client.log_metric(run_id, "val/loss", value, timestamp=1000 * (step + 1), step=step)
+    record = SimpleNamespace(logger=SimpleNamespace(experiment=client), run_id=run_id)
+    assert log_headline_metrics(record) == {"best/val/loss": 2.0}
+
+
 def test_a_tiny_run_has_the_short_params(tiny_run):
     _, run = _run(tiny_run["root"])
     short = {k: v for k, v in run.data.params.items() if k in SUMMARY_PARAMS}

@@ -34,7 +34,14 @@ from hydra_plugins.tvae_sweeper.sweeper import (
 )
 from tvae.checkpoint import read_checkpoint
 from tvae.sweep_job import LAST_CHECKPOINT, SweepTrial, data_arguments, prediction_flops
-from tvae.sweeps import StudyConfig, SweepError, element, experimental_ok, summary
+from tvae.sweeps import (
+    StudyConfig,
+    SweepError,
+    element,
+    experimental_ok,
+    storage_failure,
+    summary,
+)
 from tvae.sweeps import main as sweeps_main
 
 SEARCHPATH = f"hydra.searchpath=[file://{Path(__file__).resolve().parent}/conf]"
@@ -123,6 +130,28 @@ def test_draws_follow_seed_and_trial_number_so_no_rerun_or_other_worker_replays(
     shared = draws("shared", [first, rerun, other_worker])
     assert len(set(shared)) == 3
     assert draws("again", [_sweeper(), _sweeper()]) == shared[:2]  # reproducible
+
+
+def test_a_sweeper_killed_while_its_sampler_draws_leaves_a_trial_that_goes_stale(
+        tmp_path, monkeypatch):
+    """The trial's first heartbeat had come after the draw: a worker killed while its sampler
+    drew left a trial never beaten, RUNNING (and counted by max_trials_total) for good."""
+    config = StudyConfig("s", f"sqlite:///{tmp_path}/optuna.db", heartbeat_interval=1,
+                         grace_period=2)
+    storage = config.open_storage()
+    study = optuna.create_study(study_name="s", storage=storage)
+    space = SearchSpace.parse({"a": "choice(1, 2)"}, [])
+
+    def killed(trial):
+        raise SystemExit("killed while drawing")  # nothing after this line runs
+
+    monkeypatch.setattr(SearchSpace, "suggest", lambda self, trial: killed(trial))
+    with pytest.raises(SystemExit):
+        _sweeper()._ask(study, storage, space)
+    time.sleep(3.5)  # past the grace period (sqlite's clock counts whole seconds)
+    with experimental_ok():
+        optuna.storages.fail_stale_trials(study)
+    assert [t.state for t in study.trials] == [TrialState.FAIL]
 
 
 def test_a_trial_whose_draw_fails_is_failed_not_left_running(tmp_path):
@@ -546,3 +575,67 @@ def test_a_storage_that_cannot_be_opened_is_named(url, tmp_path):
     with pytest.raises(ValueError, match=rf"study storage '{re.escape(url)}' "
                                          r"\(hydra.sweeper.storage\) cannot be opened"):
         StudyConfig("s", url).open_storage()
+
+
+@pytest.mark.parametrize("url", ["sqlite:///:memory:", "sqlite://", "sqlite:///",
+                                 "sqlite:///file:x?mode=memory&uri=true"])
+def test_an_in_memory_storage_is_refused_before_any_trial(url):
+    """Each job process had opened its own empty in-memory study: every trial failed."""
+    with pytest.raises(SweepError, match=r"is an in-memory database, private to each process"):
+        StudyConfig("s", url).open_storage()
+
+
+@pytest.mark.parametrize("where", ["/etc/hostname/o.db", "/proc/o.db"])
+def test_a_storage_path_that_cannot_hold_a_database_is_named(where):
+    """A file where a folder should be, a folder that takes no files: OSErrors from the
+    creation lock had been tracebacks."""
+    with pytest.raises(SweepError, match=rf"study storage 'sqlite:///{where}' "
+                                         r"\(hydra.sweeper.storage\) cannot be opened"):
+        StudyConfig("s", f"sqlite:///{where}").open_storage()
+
+
+def test_a_sqlite_file_of_other_tables_is_not_written_into(tmp_path, capsys):
+    """An MLflow store given as the study storage had got Optuna's tables added to it."""
+    import sqlite3
+
+    other = tmp_path / "mlflow.db"
+    with sqlite3.connect(other) as db:
+        db.execute("CREATE TABLE experiments (id INTEGER)")
+    url = f"sqlite:///{other}"
+    with pytest.raises(SweepError, match=r"mlflow.db is not an Optuna study database \(it "
+                                         r"holds the tables \['experiments'\]\)"):
+        StudyConfig("s", url).open_storage()
+    with pytest.raises(SystemExit):
+        sweeps_main(["--storage", url])
+    assert "is not an Optuna study database" in capsys.readouterr().err
+    with sqlite3.connect(other) as db:
+        assert [r[0] for r in db.execute("SELECT name FROM sqlite_master")] == ["experiments"]
+    assert not list(tmp_path.glob("*.lock"))
+
+
+def test_reading_a_study_takes_no_lock(tmp_path, capsys):
+    """The summary command had opened a lock file for writing: on a read-only disk it could
+    not read a study."""
+    url = f"sqlite:///{tmp_path}/optuna.db"
+    optuna.create_study(study_name="s", storage=url)
+    sweeps_main(["--storage", url])
+    assert capsys.readouterr().out.strip() == "s"
+    assert not list(tmp_path.glob("*.lock"))
+
+
+def test_a_failed_storage_write_is_named_with_the_databases_reason():
+    import sqlalchemy.exc
+
+    try:
+        try:
+            raise sqlalchemy.exc.OperationalError("UPDATE trials", {}, Exception(
+                "database or disk is full"))
+        except sqlalchemy.exc.OperationalError as cause:
+            raise optuna.exceptions.StorageInternalError(
+                "An exception is raised during the commit. This typically happens due to "
+                "invalid data in the commit, e.g. exceeding max length.") from cause
+    except optuna.exceptions.StorageInternalError as exc:
+        error = storage_failure("sqlite:///o.db", exc)
+    assert isinstance(error, SweepError)
+    assert str(error) == ("study storage 'sqlite:///o.db' (hydra.sweeper.storage) failed: "
+                          "(builtins.Exception) database or disk is full")

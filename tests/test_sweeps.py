@@ -228,6 +228,43 @@ def test_a_study_continued_in_its_sweep_folder_keeps_each_trials_checkpoint(
     assert evaluated.data.seed == best.number
 
 
+def test_a_storage_that_fails_mid_sweep_ends_it_with_the_reason_and_loses_no_run(
+        tmp_path, monkeypatch, capsys, mlflow_uri):
+    """A full disk under the study database: the job's and then the sweeper's tell() had
+    ended in tracebacks whose last line was Optuna's guess ("e.g. exceeding max length")."""
+    import sqlalchemy.exc
+
+    storage = f"sqlite:///{tmp_path}/optuna.db"
+    optuna.create_study(study_name="hopeless", storage=storage).enqueue_trial(LEARNS)
+
+    def full_disk(self, trial_id, state, values=None):
+        if state == TrialState.RUNNING:
+            return original(self, trial_id, state, values)
+        cause = sqlalchemy.exc.OperationalError("UPDATE trials", {}, Exception(
+            "database or disk is full"))
+        raise optuna.exceptions.StorageInternalError("An exception is raised during the "
+                                                     "commit ... exceeding max length.") \
+            from cause
+
+    original = optuna.storages.RDBStorage.set_trial_state_values
+    monkeypatch.setattr(optuna.storages.RDBStorage, "set_trial_state_values", full_disk)
+    with pytest.raises(SystemExit) as stopped:
+        sweep_here(monkeypatch, tmp_path, "hparams_search=hopeless", TEST_SWEEPS,
+                   *job(mlflow_uri, "sweep_full_disk"), f"hydra.sweeper.storage={storage}",
+                   "hydra.sweeper.n_trials=1", f"hydra.sweep.dir={tmp_path}/sweep")
+    monkeypatch.undo()
+    err = capsys.readouterr().err
+    assert stopped.value.code == 1
+    assert f"study storage '{storage}' (hydra.sweeper.storage) failed: (builtins.Exception) " \
+           "database or disk is full" in err
+    assert "Traceback" not in err and "exceeding max length" not in err
+    (trial,) = optuna.load_study(study_name="hopeless", storage=storage).trials
+    assert trial.state == TrialState.RUNNING  # stale once its heartbeat stops: retried
+    run = runs_by_trial(mlflow_uri, "sweep_full_disk")[0]  # the training is not lost
+    assert run.info.run_id == trial.user_attrs["mlflow_run_id"]
+    assert (tmp_path / "sweep/0/checkpoints/best.ckpt").is_file()
+
+
 def test_a_study_at_its_cap_retries_a_dead_workers_trial_instead_of_counting_it(
         tmp_path, monkeypatch, mlflow_uri):
     """max_trials_total counts RUNNING trials; a dead worker's trial stays RUNNING until a

@@ -8,14 +8,23 @@ from contextlib import contextmanager
 from pathlib import Path
 
 
+def sqlite_file(url: str) -> str | None:
+    """The database file of a `sqlite:///<path>[?query]` URL ("" for none, ":memory:" for
+    SQLite's in-memory one); None for other URLs."""
+    if not url.startswith("sqlite:///"):
+        return None
+    return url.removeprefix("sqlite:///").partition("?")[0]
+
+
 @contextmanager
 def sqlite_creation_lock(url: str) -> Iterator[None]:
     """Hold an exclusive lock beside a `sqlite:///` database while the body creates or
     migrates its schema (concurrent creators race otherwise); other URLs need none."""
-    if not url.startswith("sqlite:///"):
+    path = sqlite_file(url)
+    if not path or path == ":memory:":
         yield
         return
-    db = Path(url.removeprefix("sqlite:///"))
+    db = Path(path)
     db.parent.mkdir(parents=True, exist_ok=True)
     with open(db.with_name(db.name + ".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)

@@ -14,6 +14,7 @@ parallel-coordinates view without searching:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -77,7 +78,7 @@ def log_headline_metrics(record: RunRecord,
     resume, and the weights of the first try are gone. `checkpointed`: the best checkpoint's
     own score of its monitored metric (`{"best/val/loss": ...}`), taken as it is: that
     checkpoint may be a first try's (killed between writing it and last.ckpt), and it is what
-    the run's best is. Returns what was logged."""
+    the run's best is. Epochs that scored NaN do not count. Returns what was logged."""
     if record.logger is None:
         return {}
     client = record.logger.experiment
@@ -85,8 +86,9 @@ def log_headline_metrics(record: RunRecord,
     for name in BEST_OF:
         latest = {m.step: m.value for m in sorted(
             client.get_metric_history(record.run_id, name), key=lambda m: m.timestamp)}
-        if latest:
-            best[f"best/{name}"] = min(latest.values())
+        if latest:  # NaN epochs never best (as for the checkpoint), whatever their order
+            finite = [v for v in latest.values() if not math.isnan(v)]
+            best[f"best/{name}"] = min(finite) if finite else math.nan
     best.update({k: v for k, v in (checkpointed or {}).items() if k in best})
     for key, value in best.items():
         client.log_metric(record.run_id, key, value)

@@ -38,6 +38,7 @@ from tvae.sweeps import (
     StudyConfig,
     element,
     make_pruner,
+    storage_failure,
 )
 
 log = logging.getLogger(__name__)
@@ -136,6 +137,7 @@ class SweepTrial:
 
     def __init__(self, study_config: StudyConfig, number: int, objectives: Sequence[str],
                  pruner: optuna.pruners.BasePruner) -> None:
+        self.storage_url = study_config.storage
         self.storage = study_config.open_storage()
         self.study = optuna.load_study(study_name=study_config.name, storage=self.storage,
                                        pruner=pruner)
@@ -164,7 +166,14 @@ class SweepTrial:
     def run(self, cfg: DictConfig, train: TrainFn) -> float | list[float] | None:
         """Train with `train(cfg, extra_callbacks)` and tell Optuna the outcome: COMPLETE with
         the objective values (returned), PRUNED (returns None) or FAIL (the error propagates:
-        the job failed)."""
+        the job failed). A storage that fails (a full disk) is an error with its reason; the
+        run's checkpoints and MLflow run stay, the trial goes stale and is retried."""
+        try:
+            return self._run(cfg, train)
+        except optuna.exceptions.StorageInternalError as exc:
+            raise storage_failure(self.storage_url, exc) from None
+
+    def _run(self, cfg: DictConfig, train: TrainFn) -> float | list[float] | None:
         with open_dict(cfg):
             cfg.tags = {**(cfg.get("tags") or {}), "study": self.study.study_name,
                         "trial": self.number}

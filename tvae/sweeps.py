@@ -16,6 +16,7 @@ import argparse
 import logging
 import random
 import shlex
+import sqlite3
 import threading
 import time
 import warnings
@@ -33,7 +34,7 @@ from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
 
 from tvae.config import configured
-from tvae.locks import sqlite_creation_lock
+from tvae.locks import sqlite_creation_lock, sqlite_file
 
 log = logging.getLogger(__name__)
 SCHEMA_ATTEMPTS = 5  # workers starting together on a new database server
@@ -90,6 +91,7 @@ class StudyConfig:
     def open_storage(self) -> RDBStorage:
         """The storage with heartbeats on, so that the RUNNING trials of a dead process can be
         told from live ones (see `StaleTrial` for what happens to those)."""
+        check_storage(self.storage, shared=True)
         stale = self.dead_trial()
         import sqlalchemy.exc
 
@@ -125,11 +127,49 @@ class StudyConfig:
 def storage_errors() -> tuple[type[BaseException], ...]:
     """What opening a study storage raises for a storage that is not one: a bad URL, an
     unknown dialect or a missing driver, a server that cannot be reached, a file that is no
-    database."""
+    database, a folder that cannot hold it (or its lock)."""
     import sqlalchemy.exc
 
     return (sqlalchemy.exc.ArgumentError, sqlalchemy.exc.DatabaseError,
-            sqlalchemy.exc.NoSuchModuleError, ImportError)
+            sqlalchemy.exc.NoSuchModuleError, ImportError, OSError)
+
+
+def check_storage(storage: str, shared: bool) -> None:
+    """Refuse a sqlite storage that cannot hold a sweep's study: an in-memory one where other
+    processes must reach the study (`shared`: each job would open its own, empty one), or an
+    existing file of other tables (Optuna would add its own to it)."""
+    path = sqlite_file(storage)
+    if path is None:
+        if storage.startswith("sqlite:") and shared:  # sqlite:// or sqlite:/: in memory
+            path = ":memory:"
+        else:
+            return
+    if shared and (path in ("", ":memory:") or "mode=memory" in storage):
+        raise SweepError(f"study storage {storage!r} (hydra.sweeper.storage) is an in-memory "
+                         f"database, private to each process: the jobs could not reach the "
+                         f"study. Give a file, sqlite:///<path>, or a database server")
+    if not path or not Path(path).is_file():
+        return
+    try:
+        with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
+            tables = {row[0] for row in db.execute(
+                "SELECT name FROM sqlite_master WHERE type = 'table'")}
+    except sqlite3.DatabaseError as exc:
+        raise SweepError(f"study storage {storage!r} (hydra.sweeper.storage) cannot be "
+                         f"opened: {exc}") from None
+    if tables and not {"studies", "trials", "version_info"} <= tables:
+        raise SweepError(f"study storage {storage!r} (hydra.sweeper.storage): {path} is not an "
+                         f"Optuna study database (it holds the tables {sorted(tables)[:6]}"
+                         f"{', ...' if len(tables) > 6 else ''}); give another file")
+
+
+def storage_failure(storage: str, exc: BaseException) -> SweepError:
+    """A storage operation that failed (a full disk, a read-only file, a server gone), named
+    with the database's own reason: Optuna's message for any failed commit guesses "invalid
+    data, e.g. exceeding max length"."""
+    cause = exc.__cause__ or exc
+    return SweepError(f"study storage {storage!r} (hydra.sweeper.storage) failed: "
+                      f"{str(cause).strip().splitlines()[0]}")
 
 
 class StaleTrial:
@@ -300,13 +340,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--storage", default=None, help="default: paths.optuna_storage")
     args = parser.parse_args(argv)
     storage = args.storage or default_storage()
-    database = storage.partition("?")[0].removeprefix("sqlite:///")
-    if storage.startswith("sqlite:///") and database not in ("", ":memory:") and \
-            not Path(database).is_file():  # (reading must not create one)
-        parser.error(f"no study database at {database} (storage {storage!r})")
-    try:
-        with sqlite_creation_lock(storage):
-            names = optuna.get_all_study_names(storage)
+    database = sqlite_file(storage)
+    if database not in (None, "", ":memory:") and not Path(database).is_file():
+        parser.error(f"no study database at {database} (storage {storage!r})")  # (reading
+    try:  # must not create one; nor take a lock: an existing study's schema exists)
+        check_storage(storage, shared=False)
+        names = optuna.get_all_study_names(storage)
+    except SweepError as exc:
+        parser.error(str(exc))
     except storage_errors() as exc:
         parser.error(f"study storage {storage!r} cannot be opened: "
                      f"{str(exc).strip().splitlines()[0]}")

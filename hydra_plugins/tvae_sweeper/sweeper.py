@@ -41,6 +41,7 @@ from tvae.sweeps import (
     element,
     experimental_ok,
     make_pruner,
+    storage_failure,
     summary,
 )
 
@@ -121,7 +122,15 @@ class TvaeSweeper(Sweeper):
 
     def sweep(self, arguments: list[str]) -> None:
         """Run up to n_trials trials, n_jobs at a time; `arguments` are the command line's
-        overrides (its sweeps join the search space, the rest go to every job)."""
+        overrides (its sweeps join the search space, the rest go to every job). A storage that
+        fails on the way (a full disk, a read-only file) ends the sweep with its reason; the
+        trials it could not settle go stale and are failed by the next sweep."""
+        try:
+            self._sweep(arguments)
+        except optuna.exceptions.StorageInternalError as exc:
+            raise storage_failure(self.study_config.storage, exc) from None
+
+    def _sweep(self, arguments: list[str]) -> None:
         assert self.config is not None and self.launcher is not None
         space = SearchSpace.parse(self.params, arguments)
         if not space.distributions:
@@ -250,10 +259,12 @@ class TvaeSweeper(Sweeper):
         with warnings.catch_warnings():  # the heartbeat is ours, not Study.optimize's
             warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed")
             number = study.ask().number  # nothing drawn yet
+        trial_id = self.study_config.trial_id(storage, number)
+        storage.record_heartbeat(trial_id)  # at once: a trial never beaten is never stale
         try:
             study.sampler = self._sampler(number)
             # a Trial again, for the new sampler's before_trial; then it draws
-            trial = optuna.Trial(study, self.study_config.trial_id(storage, number))
+            trial = optuna.Trial(study, trial_id)
             space.suggest(trial)
         except Exception as exc:  # the trial exists: not left RUNNING without a heartbeat
             study.tell(number, state=TrialState.FAIL, skip_if_finished=True)
