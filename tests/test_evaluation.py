@@ -390,8 +390,10 @@ def test_a_checkpoint_whose_run_is_in_another_store_logs_to_a_new_run(tiny_run, 
     assert run.data.metrics["eval/error_mean"] == pytest.approx(result["error_mean"])
 
 
-def test_results_of_a_deleted_run_go_to_a_new_run(tmp_path, caplog):
-    """A run in MLflow's trash passed the lookup, then refused the logging."""
+def test_results_of_a_deleted_run_go_to_a_new_run(tmp_path, caplog, monkeypatch):
+    """A run in MLflow's trash passed the lookup, then refused the logging. The new run's
+    experiment keeps its files with the store's (MLflow's default had been a folder relative
+    to the working directory)."""
     import mlflow
 
     from tvae.eval import _log_to_mlflow
@@ -400,11 +402,18 @@ def test_results_of_a_deleted_run_go_to_a_new_run(tmp_path, caplog):
     client = mlflow.MlflowClient(uri)
     deleted = client.create_run(client.create_experiment("train")).info.run_id
     client.delete_run(deleted)
+    table = tmp_path / "table.md"
+    table.write_text("| a |\n")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
     with caplog.at_level("WARNING", logger="tvae.eval"):
-        _log_to_mlflow(uri, "eval", deleted, {"eval/error_mean": 0.5}, [], "eval-tvae")
+        _log_to_mlflow(uri, "eval", deleted, {"eval/error_mean": 0.5}, [table], "eval-tvae",
+                       str(tmp_path / "artifacts"))
     assert f"{deleted} is not in" in caplog.text
     (run,) = client.search_runs([client.get_experiment_by_name("eval").experiment_id])
     assert run.data.metrics == {"eval/error_mean": 0.5}
+    assert list((tmp_path / "artifacts").rglob("table.md")) and not list(elsewhere.rglob("*"))
 
 
 def test_compare_two_runs_makes_one_table_and_shared_figures(tiny_run, make_cfg, tmp_path):
