@@ -3,6 +3,7 @@
 import copy
 import os
 import pickle
+import signal
 
 import numpy as np
 import pytest
@@ -45,6 +46,30 @@ def test_a_stream_continues_and_copies_or_forks_draw_their_own(kind):
         assert not np.array_equal(draw(clone.get()), draw(copy.deepcopy(stream.get())))
     child = _forked_draw(stream, draw)
     assert len(child) == 4 and not np.array_equal(child, draw(stream.get()))
+
+
+def test_a_forked_worker_predicts_instead_of_hanging(predictor):
+    """After a parallel torch operation in the parent, a forked child's first one had hung
+    for good (torch's OpenMP pool does not survive fork): a multiprocessing Pool of
+    predictors never answered."""
+    big = torch.randn(256, 256)
+    big @ big  # the parent's thread pool in use
+    times = np.arange(30) / 180
+    obs = np.c_[0.1 * times, 1.0 + 3 * times, 0.5 + 2 * times - 4.9 * times**2]
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: predict and multiply, or be killed by the alarm
+        signal.alarm(30)
+        f = predictor.predict(times, obs, times[-1:] + 0.1, seed=1)
+        big @ big
+        os.write(write, f"{torch.get_num_threads()} {f.mean.shape}".encode())
+        os._exit(0)
+    os.close(write)
+    _, status = os.waitpid(pid, 0)
+    answer = os.read(read, 1024).decode()
+    os.close(read)
+    assert os.waitstatus_to_exitcode(status) == 0, f"the child ended by {status}"
+    assert answer == "1 (1, 3)"
 
 
 def test_copied_predictors_do_not_repeat_each_others_unseeded_samples(predictor):

@@ -19,6 +19,7 @@ its own draws, as evaluation gives every flight (`tvae.metrics.flight_seeds`).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -34,6 +35,17 @@ from tvae.streams import batch_normal, torch_stream
 
 if TYPE_CHECKING:
     from tvae.streaming import Session
+
+def _one_thread_after_fork() -> None:
+    """torch's CPU thread pool (OpenMP) does not survive a fork: once the parent has run a
+    parallel operation, a forked child's first one hangs for good (plain torch does too),
+    and so does asking the child for more threads. A child computes on one thread, which
+    works (and is what each of N forked workers should use anyway); for more, start workers
+    with the spawn method."""
+    torch.set_num_threads(1)
+
+
+os.register_at_fork(after_in_child=_one_thread_after_fork)
 
 MAX_DRAWS = 2**16  # n_samples × trajectories per call: bounds memory at ~0.2 GB for T = 216
 # n_samples × prediction times (of all trajectories) per call: the answer's samples, ~0.2 GB
