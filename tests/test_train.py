@@ -165,6 +165,16 @@ def test_bad_config_values_fail_early_with_the_name(make_cfg):
             train(make_cfg(*TINY, bad))
     with pytest.raises(ValueError, match="data.seed must be >= 0, got -1"):
         train(make_cfg(*TINY, "data.seed=-1"))
+    for bad in ("5", "-1", "'5 minutes'", "{minute:1}", "{minutes:-1}"):  # (a number had
+        with pytest.raises(ValueError, match=r'trainer.max_time must be "DD:HH:MM:SS"'):  # failed
+            train(make_cfg(*TINY, f"trainer.max_time={bad}"))  # in Lightning: no total_seconds)
+
+
+def test_max_time_as_a_mapping_of_time_units_is_lightnings_own(make_cfg):
+    """Hydra had handed the mapping on as its config node, which Lightning refused."""
+    metrics = train(make_cfg(*TINY, "trainer.max_time={minutes:10}", "logger=none",
+                             "test=false"))
+    assert metrics
 
 
 @pytest.mark.parametrize("override, error, match", [

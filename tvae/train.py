@@ -8,9 +8,11 @@
 from __future__ import annotations
 
 import logging
+import re
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -102,7 +104,8 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
         # no checkpoint callback (callbacks=none): no checkpoints, not Lightning's default one
         trainer: L.Trainer = instantiate(cfg, "trainer", callbacks=[*callbacks, Heartbeat(record)],
                                          logger=logger or False, plugins=[AtomicCheckpointIO()],
-                                         enable_checkpointing=ckpt_cb is not None)
+                                         enable_checkpointing=ckpt_cb is not None,
+                                         max_time=max_time(cfg))
         record.log_config(cfg)
         record.set_tags({"model": model.model_name, "data": datamodule.name,
                          **({"resumed_from_run": origin} if origin else {}),
@@ -167,6 +170,7 @@ def check_run_config(cfg: DictConfig) -> None:
                                not (epochs >= 1 or epochs == -1)):
         raise ValueError(f"trainer.max_epochs must be an integer >= 1, or -1 for no limit "
                          f"(then trainer.max_time ends the run), got {epochs!r}")
+    max_time(cfg)
     every = (cfg.get("trainer") or {}).get("check_val_every_n_epoch")
     if every not in (None, 1):  # ReduceLROnPlateau and the best checkpoint read it each epoch
         raise ValueError(f"trainer.check_val_every_n_epoch must be 1: the learning-rate "
@@ -189,6 +193,27 @@ def check_run_config(cfg: DictConfig) -> None:
             check_count(f"{step}.n_samples", settings.get("n_samples"), minimum=2)
             if step == "calibration":
                 check_count("calibration.repeats", settings.get("repeats"), minimum=1)
+
+
+TIME_UNITS = ("weeks", "days", "hours", "minutes", "seconds", "milliseconds")
+
+
+def max_time(cfg: DictConfig) -> str | timedelta | None:
+    """`trainer.max_time` checked, as Lightning takes it: "DD:HH:MM:SS", a mapping of time
+    units as a timedelta (Hydra would hand on a config node, which Lightning refused) or
+    None. A number had failed there as "'int' object has no attribute 'total_seconds'"."""
+    value = (cfg.get("trainer") or {}).get("max_time")
+    if value is None:
+        return None
+    if isinstance(value, str) and re.fullmatch(r"\d+:\d\d:\d\d:\d\d", value.strip()):
+        return value
+    if isinstance(value, Mapping) and value and set(value) <= set(TIME_UNITS) and all(
+            not isinstance(v, bool) and isinstance(v, int | float) and v >= 0
+            for v in value.values()):
+        return timedelta(**{str(k): v for k, v in value.items()})
+    raise ValueError(f"trainer.max_time must be \"DD:HH:MM:SS\" (e.g. \"00:00:14:00\"), a "
+                     f"mapping of {', '.join(TIME_UNITS)} to numbers >= 0 (e.g. "
+                     f"{{minutes: 14}}) or null for no limit, got {value!r}")
 
 
 def _save_fitted(trainer: L.Trainer, ckpt_cb: ModelCheckpoint) -> None:
