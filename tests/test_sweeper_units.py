@@ -112,6 +112,10 @@ def _sweeper(**changes) -> TvaeSweeper:
     ({"direction": ["minimize", "minimize"], "objectives": ["a", "b"]}, "pruner=none"),
     ({"n_jobs": 0}, "n_jobs must be at least 1"),
     ({"grace_period": 30}, "must exceed heartbeat_interval"),
+    # the natural override of a config group's choice as a value: a traceback and a FAIL trial
+    ({"sampler": "random"}, r"hydra.sweeper.sampler must be a sampler config, got 'random': "
+                            r"choose one as a config group, hydra/sweeper/sampler=random"),
+    ({"pruner": "median"}, r"hydra/sweeper/pruner=median"),
 ])
 def test_the_sweeper_refuses_bad_settings(changes, message):
     with pytest.raises(ValueError, match=message):

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -99,6 +100,11 @@ class TvaeSweeper(Sweeper):
             raise SweepError(f"hydra.sweeper.grace_period={grace_period} must exceed "
                              f"heartbeat_interval={heartbeat_interval}: live trials would look "
                              f"stale")
+        for group, value in (("sampler", sampler), ("pruner", pruner)):
+            if value is not None and not isinstance(value, Mapping):  # e.g. sampler=random
+                raise SweepError(f"hydra.sweeper.{group} must be a {group} config, got "
+                                 f"{value!r}: choose one as a config group, "
+                                 f"hydra/sweeper/{group}={value}")
         pruning = pruner is not None and pruner.get("_target_") != "optuna.pruners.NopPruner"
         if pruning and len(self.directions) > 1:
             raise SweepError("Optuna prunes single-objective studies only: choose "
