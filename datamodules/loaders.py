@@ -332,19 +332,23 @@ def _group(
 def _read_legacy_npz(
     path: Path, allow_pickle: bool, dim: int
 ) -> tuple[list[str], list[tuple[np.ndarray, np.ndarray]]]:
-    if not allow_pickle:
-        raise ValueError(
-            f"{path} is in the legacy npz layout (object arrays Times, X), which only loads by "
-            "running pickle: set data.allow_pickle=true, for files you trust only")
+    """Times and X of each flight; read without pickle first, so that a file that is not in
+    the layout, or holds plain numeric arrays, is told as such (not asked for pickle)."""
+    pickled = False  # object arrays, which only pickle reads
     try:
-        data = np.load(path, allow_pickle=True)
-        if not isinstance(data, NpzFile):
-            raise ValueError(f"it holds a {type(data).__name__}, not an npz archive")
-        with data:
-            if "Times" not in data or "X" not in data:
-                raise ValueError(f"it needs arrays 'Times' and 'X', has {list(data)}")
-            times, xs = list(data["Times"]), list(data["X"])
+        try:
+            times, xs = _legacy_arrays(path, allow_pickle=False)
+        except ValueError as exc:
+            pickled = "allow_pickle" in str(exc)
+            if not (pickled and allow_pickle):
+                raise
+            times, xs = _legacy_arrays(path, allow_pickle=True)
     except (OSError, EOFError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as exc:
+        if pickled and not allow_pickle:
+            raise ValueError(
+                f"{path} is in the legacy npz layout (object arrays Times, X), which only loads "
+                "by running pickle: set data.allow_pickle=true, for files you trust only"
+            ) from None
         raise ValueError(f"{path} is not a readable legacy npz file: {exc}") from None
     if len(times) != len(xs):
         raise ValueError(f"{path}: {len(times)} Times entries but {len(xs)} X entries")
@@ -356,6 +360,16 @@ def _read_legacy_npz(
                              f"and D = {dim}")
         raw.append((t, x))
     return [str(i) for i in range(len(raw))], raw
+
+
+def _legacy_arrays(path: Path, allow_pickle: bool) -> tuple[list[Any], list[Any]]:
+    data = np.load(path, allow_pickle=allow_pickle)
+    if not isinstance(data, NpzFile):
+        raise ValueError(f"it holds a {type(data).__name__}, not an npz archive")
+    with data:
+        if "Times" not in data or "X" not in data:
+            raise ValueError(f"it needs arrays 'Times' and 'X', has {list(data)}")
+        return list(data["Times"]), list(data["X"])
 
 
 def _clean(

@@ -82,6 +82,20 @@ def test_a_file_with_no_usable_flight_is_an_error(tmp_path):
         load_flights(_csv(tmp_path, _rows("a", 3)))
 
 
+def test_an_npz_that_needs_no_pickle_is_not_asked_for_it(tmp_path):
+    """Every npz had been called the pickled legacy layout without data.allow_pickle."""
+    other = tmp_path / "plain.npz"
+    np.savez(other, a=np.zeros(3))
+    with pytest.raises(ValueError, match=r"plain.npz is not a readable legacy npz file: it "
+                                         r"needs arrays 'Times' and 'X', has \['a'\]"):
+        load_flights(other)
+    numeric = tmp_path / "numeric.npz"  # equal-length flights: plain float arrays
+    t = np.arange(12) * 0.01
+    np.savez(numeric, Times=np.stack([t, t]), X=np.random.default_rng(0).normal(size=(2, 12, 3)))
+    loaded, ids, _ = load_flights(numeric)
+    assert ids == ["0", "1"] and loaded[1].positions.shape == (12, 3)
+
+
 def test_custom_columns_and_dimensions(tmp_path):
     body = "".join(f"f1,{i * 0.01},{i},{-i}\n" for i in range(11))
     flights, _, _ = load_flights(_csv(tmp_path, body, header="id,time,u,v\n"), id_column="id",
