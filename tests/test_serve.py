@@ -71,6 +71,12 @@ def test_round_trip_matches_the_predictor(server, query, tiny_run, encoding):
     ({"times": [0.0], "obs": [[0, 0, 0]], "pred_times": [0.1], "schema": True}, "schema True"),
     (b"[1, 2]", "JSON object"),
     ({"times": [0.0]}, r"missing field\(s\) \['obs', 'pred_times'\]"),
+    # found by a new user: raw parser text, an empty unknown list, a repeat and 1.0 passed
+    (b"not json", r"^the request is not valid JSON: Expecting value"),
+    ({}, r"^missing field\(s\) \['obs', 'pred_times', 'times'\]; a request has"),
+    (b'{"times": [0.0], "times": [1.0], "obs": [[0, 0, 0]], "pred_times": [0.1]}',
+     r"repeats the field\(s\) \['times'\]"),
+    ({"times": [0.0], "obs": [[0, 0, 0]], "pred_times": [0.1], "schema": 1.0}, "schema 1.0"),
     ({"times": [0.0], "obs": [[0, 0, 0]], "pred_times": [0.1], "colour": 1}, "colour"),
     ({"times": [0.0], "obs": [[0, 0]], "pred_times": [0.1]}, "obs must have shape"),
     ({"times": [0.0], "obs": [[0, 0, 0]], "pred_times": [0.1], "n_samples": "30"}, "n_samples"),

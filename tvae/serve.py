@@ -39,22 +39,41 @@ LINGER_MS = 2000  # how long a stopping server waits to deliver the reply in han
 MAX_JSON_SAMPLES = 2**20  # sample coordinates (S·K·D) in a JSON reply: ~20 MB of text
 
 
+def _request_object(frame: bytes) -> dict[str, Any]:
+    """A request frame as a JSON object whose keys each appear once (a repeated key would
+    otherwise leave only its last value, unnoticed)."""
+    def pairs(items: list[tuple[str, Any]]) -> dict[str, Any]:
+        keys = [k for k, _ in items]
+        repeated = sorted({k for k in keys if keys.count(k) > 1})
+        if repeated:
+            raise ValueError(f"the request repeats the field(s) {repeated}")
+        return dict(items)
+
+    try:
+        msg = json.loads(frame, object_pairs_hook=pairs)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"the request is not valid JSON: {exc}") from None
+    if not isinstance(msg, dict):
+        raise ValueError("a request must be a JSON object")
+    return msg
+
+
 def answer(predictor: Predictor, frames: list[bytes]) -> list[bytes]:
     """The reply frames to one request's frames; any bad input becomes an error reply naming
     it."""
     try:
         if len(frames) != 1:
             raise ValueError(f"a request is one frame (a JSON object), got {len(frames)}")
-        msg = json.loads(frames[0])
-        if not isinstance(msg, dict):
-            raise ValueError("a request must be a JSON object")
+        msg = _request_object(frames[0])
         unknown = sorted(set(msg) - FIELDS)
         missing = sorted({"times", "obs", "pred_times"} - set(msg))
         if unknown or missing:
-            raise ValueError(f"unknown field(s) {unknown}, missing field(s) {missing}; a "
-                             f"request has {sorted(FIELDS)}")
+            found = [f"unknown field(s) {unknown}" if unknown else "",
+                     f"missing field(s) {missing}" if missing else ""]
+            raise ValueError(f"{', '.join(f for f in found if f)}; a request has "
+                             f"{sorted(FIELDS)}")
         schema = msg.get("schema", SCHEMA)
-        if isinstance(schema, bool) or schema != SCHEMA:
+        if type(schema) is not int or schema != SCHEMA:  # (not 1.0, not true)
             raise ValueError(f"schema {msg['schema']!r} is not supported (this server: "
                              f"{SCHEMA})")
         if not isinstance(msg.get("samples", False), bool):
