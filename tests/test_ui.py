@@ -62,6 +62,18 @@ def test_the_listing_names_experiments_with_runs_only():
     assert "no runs in this store yet" in describe("http://h:1", [default])
 
 
+@pytest.mark.parametrize("args, message", [
+    (["--store", "sqlite:////no/such/mlruns/mlflow.db"],
+     r"no MLflow store at /no/such/mlruns/mlflow.db"),  # (a typo had created an empty one)
+    (["--port", "99999"], r"--port must be in 1..65535, got 99999"),  # (uvicorn's traceback)
+])
+def test_a_bad_store_or_port_is_one_line_before_any_server(args, message, capsys):
+    with pytest.raises(SystemExit) as stopped:
+        ui_main(args)
+    assert stopped.value.code == 2 and re.search(message, capsys.readouterr().err)
+    assert not Path("/no/such").exists()
+
+
 def test_the_store_is_the_configs_paths_mlflow_uri():
     GlobalHydra.instance().clear()
     assert configured_store() == f"sqlite:///{repo_root()}/mlruns/mlflow.db"

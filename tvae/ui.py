@@ -23,11 +23,13 @@ import time
 import urllib.request
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any
 from urllib.parse import urlencode
 
 from tvae.config import configured
+from tvae.locks import sqlite_file
 from tvae.run_summary import BEST_OF
 
 
@@ -186,6 +188,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.store and args.overrides:
         parser.error("give either --store or config overrides, not both")
+    if not 1 <= args.port <= 65535:
+        parser.error(f"--port must be in 1..65535, got {args.port}")
+    database = sqlite_file(args.store or "")
+    if database and database != ":memory:" and not Path(database).is_file():  # a typo had
+        parser.error(f"no MLflow store at {database} (--store {args.store})")  # made a new one
     store = args.store or configured_store(args.overrides)
     signal.signal(signal.SIGTERM, _stop_on_sigterm)
     try:
