@@ -145,6 +145,37 @@ def test_cli_entry_point_runs_and_returns_the_metric(tmp_path):
     assert list((tmp_path / "outputs" / "train").glob("*/checkpoints/best.ckpt"))
 
 
+@pytest.mark.parametrize("command, message", [
+    (["tvae.train", "model.config.latent_dim=0"],
+     "model: latent_dim must be a positive integer, got 0"),
+    (["tvae.train", "data=real", "data.path=/no/such.csv"], "no data file at /no/such.csv"),
+    (["tvae.eval", "ckpt=no_such.ckpt"], "'no_such.ckpt' is neither a checkpoint file nor"),
+])
+def test_a_bad_setting_is_its_message_not_a_traceback(tmp_path, command, message):
+    """The message had come after up to 57 lines of traceback, mostly Hydra's instantiate."""
+    out = subprocess.run([sys.executable, "-m", *command, "logger=none" if "train" in
+                          command[0] else "log_to_mlflow=false", f"paths.root_dir={tmp_path}"],
+                         capture_output=True, text=True, cwd=tmp_path)
+    assert out.returncode == 1
+    assert message in out.stderr, out.stderr[-3000:]
+    assert "Traceback" not in out.stderr and 'File "' not in out.stderr  # no frame at all
+
+
+def test_input_errors_are_compact_but_keep_their_kind_and_named_subclasses():
+    from hydra.errors import CompactHydraException
+
+    from tvae.config import input_errors
+    from tvae.heldout import SeenFlightsError
+
+    for error in (ValueError("v"), TypeError("t"), FileNotFoundError("f")):
+        with pytest.raises(type(error), match=str(error)) as caught, input_errors():
+            raise error
+        assert isinstance(caught.value, CompactHydraException)
+    with pytest.raises(SeenFlightsError) as caught, input_errors():  # caught by name elsewhere
+        raise SeenFlightsError("seen")
+    assert type(caught.value) is SeenFlightsError
+
+
 def test_bad_config_values_fail_early_with_the_name(make_cfg):
     with pytest.raises(ValueError, match="encoder_hidden"):
         train(make_cfg(*TINY, "model.config.encoder_hidden=[0]"))

@@ -12,11 +12,13 @@ import logging
 import os
 import signal
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import hydra
-from hydra.errors import InstantiationException
+from hydra.errors import CompactHydraException, InstantiationException
 from omegaconf import DictConfig, OmegaConf
 
 _PACKAGE = Path(__file__).resolve().parent
@@ -74,6 +76,37 @@ def instantiate(cfg: DictConfig, key: str, **kwargs: Any) -> Any:
         if type(cause) in (ValueError, TypeError):
             raise type(cause)(f"{key}: {cause}") from exc
         raise
+
+
+class ConfigValueError(CompactHydraException, ValueError):
+    """A setting, file or checkpoint that the command cannot use: Hydra prints the message
+    alone, not the traceback up to where a check found it (HYDRA_FULL_ERROR=1 shows it)."""
+
+
+class ConfigTypeError(CompactHydraException, TypeError):
+    """`ConfigValueError` for a value of the wrong type."""
+
+
+class ConfigFileNotFoundError(CompactHydraException, FileNotFoundError):
+    """`ConfigValueError` for a file that is not there."""
+
+
+_COMPACT = {ValueError: ConfigValueError, TypeError: ConfigTypeError,
+            FileNotFoundError: ConfigFileNotFoundError}
+
+
+@contextmanager
+def input_errors() -> Iterator[None]:
+    """The body checks a command's input (config, data files, checkpoints): its plain
+    ValueErrors, TypeErrors and FileNotFoundErrors reach the user as their one-line message
+    (their subclasses, which callers catch by name, pass as they are)."""
+    try:
+        yield
+    except (ValueError, TypeError, FileNotFoundError) as exc:
+        compact = _COMPACT.get(type(exc))
+        if compact is None:
+            raise
+        raise compact(str(exc)) from exc
 
 
 class _NoTips(logging.Filter):

@@ -23,7 +23,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from tvae import metrics, scoring
 from tvae.checkpoint import read_checkpoint
-from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
+from tvae.config import CONFIG_DIR, input_errors, instantiate, silence_benign_warnings
 from tvae.forecaster import DataSpec, TooFewObservationsError, flight_arrays
 from tvae.heldout import SeenFlightsError, check_unseen, run_split
 from tvae.predictor import Predictor, load_predictor
@@ -498,7 +498,8 @@ def _tagged_runs(tracking_uri: str, tag: str) -> dict[str, str]:
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="eval")
 def main(cfg: DictConfig) -> float:
     try:
-        return evaluate(cfg)["error_mean"]
+        with input_errors():
+            return evaluate(cfg)["error_mean"]
     except SeenFlightsError as exc:
         raise SystemExit(f"tvae-eval: {exc}") from None
 
@@ -506,14 +507,16 @@ def main(cfg: DictConfig) -> float:
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="compare")
 def compare_main(cfg: DictConfig) -> None:
     try:
-        compare(cfg)
+        with input_errors():
+            compare(cfg)
     except SeenFlightsError as exc:
         raise SystemExit(f"tvae-compare: {exc}") from None
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="cv")
 def cv_main(cfg: DictConfig) -> float:
-    return cross_validate(cfg)["error_mean"]
+    with input_errors():
+        return cross_validate(cfg)["error_mean"]
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ from tvae.config import (
     CONFIG_DIR,
     SIGTERM_EXIT,
     TRAIN_CONFIG,
+    input_errors,
     instantiate,
     silence_benign_warnings,
 )
@@ -69,29 +70,30 @@ def run_training(cfg: DictConfig, extra_callbacks: Sequence[Callback] = ()) -> T
     """`train`, also telling where the run and its best checkpoint are; `extra_callbacks` join
     the configured ones (a sweep trial's pruning)."""
     silence_benign_warnings()
-    check_run_config(cfg)
-    L.seed_everything(cfg.seed, workers=True)
-    datamodule: FlightData = instantiate(cfg, "data")
-    datamodule.setup("fit")
-    model: ForecastModule = instantiate(cfg, "model", data=datamodule.spec.as_dict())
+    with input_errors():  # (a bad setting, data file or checkpoint: its message)
+        check_run_config(cfg)
+        L.seed_everything(cfg.seed, workers=True)
+        datamodule: FlightData = instantiate(cfg, "data")
+        datamodule.setup("fit")
+        model: ForecastModule = instantiate(cfg, "model", data=datamodule.spec.as_dict())
 
-    callbacks: list[Callback] = [
-        hydra.utils.instantiate(c) for c in (cfg.get("callbacks") or {}).values()
-    ] + list(extra_callbacks)
-    ckpt_cb = next((c for c in callbacks if isinstance(c, ModelCheckpoint)), None)
-    ckpt_path = cfg.get("ckpt_path")
-    split = datamodule.split()  # recorded data: the flight ids of each split, else None
-    resume = _resume_checkpoint(ckpt_path, model, split,
-                                (cfg.get("trainer") or {}).get("max_epochs"))
-    if resume is not None and model.pretrained is not None:
-        model.resume_fine_tuning(resume)
-    if resume is not None and ckpt_cb is not None:
-        # go on in the run's own checkpoint folder: Lightning then restores the best score and
-        # path, so best.ckpt stays the best over the whole run
-        ckpt_cb.dirpath = str(Path(ckpt_path).resolve().parent)
-        if isinstance(ckpt_cb, BestAndLastCheckpoint):  # (a moved folder: tvae.checkpointing)
-            ckpt_cb.resumed_run = resume.get("mlflow_run_id")
-    logger, continued, origin = _make_logger(cfg, model, datamodule, resume)
+        callbacks: list[Callback] = [
+            hydra.utils.instantiate(c) for c in (cfg.get("callbacks") or {}).values()
+        ] + list(extra_callbacks)
+        ckpt_cb = next((c for c in callbacks if isinstance(c, ModelCheckpoint)), None)
+        ckpt_path = cfg.get("ckpt_path")
+        split = datamodule.split()  # recorded data: the flight ids of each split, else None
+        resume = _resume_checkpoint(ckpt_path, model, split,
+                                    (cfg.get("trainer") or {}).get("max_epochs"))
+        if resume is not None and model.pretrained is not None:
+            model.resume_fine_tuning(resume)
+        if resume is not None and ckpt_cb is not None:
+            # go on in the run's own checkpoint folder: Lightning then restores the best score and
+            # path, so best.ckpt stays the best over the whole run
+            ckpt_cb.dirpath = str(Path(ckpt_path).resolve().parent)
+            if isinstance(ckpt_cb, BestAndLastCheckpoint):  # (a moved folder: tvae.checkpointing)
+                ckpt_cb.resumed_run = resume.get("mlflow_run_id")
+        logger, continued, origin = _make_logger(cfg, model, datamodule, resume)
     # One MLflow run, kept by global rank 0; under DDP the other processes only train. Each
     # process knows its rank before `fit` from its launcher: Lightning's (one node), torchrun
     # or srun.
