@@ -265,6 +265,22 @@ def test_a_storage_that_fails_mid_sweep_ends_it_with_the_reason_and_loses_no_run
     assert (tmp_path / "sweep/0/checkpoints/best.ckpt").is_file()
 
 
+def test_a_misspelt_objective_stops_the_sweep_after_its_first_trial(tmp_path, monkeypatch,
+                                                                      capsys):
+    """Every trial had failed the same way until the failure budget was spent."""
+    storage = f"sqlite:///{tmp_path}/optuna.db"
+    with pytest.raises(SystemExit) as stopped:
+        sweep_here(monkeypatch, tmp_path, "hparams_search=hopeless", TEST_SWEEPS, *JOB,
+                   "logger=none", "hydra.sweeper.objectives=[val/err_men]",
+                   f"hydra.sweeper.storage={storage}", "hydra.sweeper.n_trials=3",
+                   "sweep_max_failure_rate=1.0", f"hydra.sweep.dir={tmp_path}/sweep")
+    assert stopped.value.code == 1
+    assert ("sweep stopped: trial 0 cannot be scored: the pruner watches 'val/err_men', which "
+            "validation does not log") in capsys.readouterr().err
+    trials = optuna.load_study(study_name="hopeless", storage=storage).trials
+    assert [t.state for t in trials] == [TrialState.FAIL]
+
+
 def test_a_study_at_its_cap_retries_a_dead_workers_trial_instead_of_counting_it(
         tmp_path, monkeypatch, mlflow_uri):
     """max_trials_total counts RUNNING trials; a dead worker's trial stays RUNNING until a

@@ -33,6 +33,7 @@ from tvae.config import CONFIG_DIR
 from tvae.heldout import SplitChangedError
 from tvae.sweeps import (
     DATA_ARGUMENTS,
+    MISSING_OBJECTIVE,
     STATES,
     Heartbeat,
     StudyConfig,
@@ -43,6 +44,10 @@ from tvae.sweeps import (
 
 log = logging.getLogger(__name__)
 LAST_CHECKPOINT = "last_checkpoint"  # the trial's user attribute: where its job's last.ckpt is
+
+
+class MissingObjectiveError(KeyError):
+    """An objective the trial's run does not log: every trial of the sweep would fail so."""
 
 
 class TrainingOutcome(Protocol):
@@ -110,8 +115,9 @@ class TrialCallback(L.Callback):
             return
         metric = trainer.callback_metrics.get(self.monitor)
         if metric is None:
-            raise KeyError(f"the pruner watches {self.monitor!r}, which validation does not log; "
-                           f"it logs {sorted(trainer.callback_metrics)}")
+            raise MissingObjectiveError(f"the pruner watches {self.monitor!r}, which "
+                                        f"validation does not log; it logs "
+                                        f"{sorted(trainer.callback_metrics)}")
         value, epoch = float(metric), trainer.current_epoch
         self.trial.report(value, step=epoch)
         if self.trial.should_prune():
@@ -190,8 +196,10 @@ class SweepTrial:
                 log.info("trial %d: %s", self.number, pruned)
                 self._finish(tracker, state=TrialState.PRUNED)
                 return None
-            except Exception:
+            except Exception as exc:
                 log.exception("trial %d failed", self.number)
+                if isinstance(exc, MissingObjectiveError):  # the sweeper stops on it
+                    trial.set_user_attr(MISSING_OBJECTIVE, str(exc.args[0]))
                 self._finish(tracker, state=TrialState.FAIL)
                 raise
             trial.set_user_attr("checkpoint", result.best_checkpoint)
@@ -260,8 +268,8 @@ class SweepTrial:
         for key in (f"best/{name}", name):
             if key in result.metrics:
                 return float(result.metrics[key])
-        raise KeyError(f"objective {name!r} is neither a metric of the run "
-                       f"({sorted(result.metrics)}) nor a cost ({sorted(COSTS)})")
+        raise MissingObjectiveError(f"objective {name!r} is neither a metric of the run "
+                                    f"({sorted(result.metrics)}) nor a cost ({sorted(COSTS)})")
 
 
 def data_arguments(cfg: DictConfig, config_name: str) -> list[str]:

@@ -42,6 +42,7 @@ SCHEMA_ATTEMPTS = 5  # workers starting together on a new database server
 STATES = {TrialState.COMPLETE: "complete", TrialState.PRUNED: "pruned",
           TrialState.FAIL: "failed", TrialState.RUNNING: "running", TrialState.WAITING: "waiting"}
 DATA_ARGUMENTS = "data_arguments"  # a trial's user attribute: tvae-eval's arguments for its data
+MISSING_OBJECTIVE = "missing_objective"  # a trial's user attribute: why no trial can be scored
 TRIAL_NUMBER = "${sweep_trial}"  # the job config's reference to its trial's number
 OVERRIDES = OverridesParser.create()  # Hydra's override grammar
 

@@ -36,6 +36,7 @@ from optuna.trial import TrialState
 from hydra_plugins.tvae_sweeper.space import SearchSpace
 from tvae.config import CONFIG_DIR, SIGTERM_EXIT, TRAIN_CONFIG
 from tvae.sweeps import (
+    MISSING_OBJECTIVE,
     Heartbeat,
     StudyConfig,
     SweepError,
@@ -300,6 +301,10 @@ class TvaeSweeper(Sweeper):
                 retried = self.study_config.dead_trial()(
                     study, frozen, f"was killed by {_signal_name(killed_by)}")
         log.info("trial %d: %s %s", number, frozen.state.name, frozen.values or "")
+        missing = frozen.user_attrs.get(MISSING_OBJECTIVE)
+        if missing:  # a misspelt objective: every further trial would fail the same way
+            raise SweepError(f"sweep stopped: trial {number} cannot be scored: {missing} "
+                             f"(hydra.sweeper.objectives {self.objectives})")
         return frozen.state, retried
 
 
