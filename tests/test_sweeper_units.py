@@ -35,6 +35,7 @@ from hydra_plugins.tvae_sweeper.sweeper import (
 from tvae.checkpoint import read_checkpoint
 from tvae.sweep_job import LAST_CHECKPOINT, SweepTrial, data_arguments, prediction_flops
 from tvae.sweeps import (
+    Heartbeat,
     StudyConfig,
     SweepError,
     element,
@@ -128,7 +129,8 @@ def test_draws_follow_seed_and_trial_number_so_no_rerun_or_other_worker_replays(
     def draws(db: str, sweepers: list[TvaeSweeper]) -> list[float]:
         storage = StudyConfig("s", f"sqlite:///{tmp_path}/{db}.db").open_storage()
         study = optuna.create_study(study_name="s", storage=storage)
-        return [sweeper._ask(study, storage, space).params["x"] for sweeper in sweepers]
+        beat = Heartbeat(storage, 1)
+        return [sweeper._ask(study, storage, space, beat).params["x"] for sweeper in sweepers]
 
     first, rerun, other_worker = _sweeper(), _sweeper(), _sweeper()  # all with seed 3
     shared = draws("shared", [first, rerun, other_worker])
@@ -151,7 +153,7 @@ def test_a_sweeper_killed_while_its_sampler_draws_leaves_a_trial_that_goes_stale
 
     monkeypatch.setattr(SearchSpace, "suggest", lambda self, trial: killed(trial))
     with pytest.raises(SystemExit):
-        _sweeper()._ask(study, storage, space)
+        _sweeper()._ask(study, storage, space, Heartbeat(storage, 1))
     time.sleep(3.5)  # past the grace period (sqlite's clock counts whole seconds)
     with experimental_ok():
         optuna.storages.fail_stale_trials(study)
@@ -163,13 +165,14 @@ def test_a_trial_whose_draw_fails_is_failed_not_left_running(tmp_path):
     trial exists: it must end FAIL (it has no heartbeat, so nothing else would end it)."""
     storage = StudyConfig("s", f"sqlite:///{tmp_path}/optuna.db").open_storage()
     study = optuna.create_study(study_name="s", storage=storage)
-    _sweeper()._ask(study, storage, SearchSpace.parse({"a": "choice(1, 2)"}, []))
+    beat = Heartbeat(storage, 1)
+    _sweeper()._ask(study, storage, SearchSpace.parse({"a": "choice(1, 2)"}, []), beat)
     study.tell(0, 1.0)
     with pytest.raises(ValueError, match="another search space than this sweep's"):
-        _sweeper()._ask(study, storage, SearchSpace.parse({"a": "choice(1, 2, 3)"}, []))
+        _sweeper()._ask(study, storage, SearchSpace.parse({"a": "choice(1, 2, 3)"}, []), beat)
     bad = _sweeper(sampler={"_target_": "optuna.samplers.RandomSampler", "n_startup_trials": 5})
     with pytest.raises(Exception, match="n_startup_trials"):
-        bad._ask(study, storage, SearchSpace.parse({"a": "choice(1, 2)"}, []))
+        bad._ask(study, storage, SearchSpace.parse({"a": "choice(1, 2)"}, []), beat)
     assert [t.state for t in study.trials] == [TrialState.COMPLETE, TrialState.FAIL,
                                                TrialState.FAIL]
 
@@ -643,3 +646,48 @@ def test_a_failed_storage_write_is_named_with_the_databases_reason():
     assert isinstance(error, SweepError)
     assert str(error) == ("study storage 'sqlite:///o.db' (hydra.sweeper.storage) failed: "
                           "(builtins.Exception) database or disk is full")
+
+
+def test_a_schema_being_created_by_another_worker_is_not_refused(tmp_path):
+    """Optuna creates its tables one by one: a worker looking in between (before the creation
+    lock) had been refused, 'not an Optuna study database'."""
+    import sqlite3
+
+    from tvae.sweeps import check_storage
+
+    partial = tmp_path / "optuna.db"
+    with sqlite3.connect(partial) as db:
+        db.execute("CREATE TABLE studies (study_id INTEGER)")
+    check_storage(f"sqlite:///{partial}", shared=True, whole=False)  # being created: wait
+    with pytest.raises(SweepError, match="is not an Optuna study database"):
+        check_storage(f"sqlite:///{partial}", shared=True)  # (under the lock: whole or not)
+
+
+def test_a_path_with_a_hash_is_checked_as_that_file(tmp_path, monkeypatch):
+    """The read-only URI had ended the path at '#': SQLite opened (and created) 'x' instead."""
+    import sqlite3
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "x#y").mkdir()
+    with sqlite3.connect(tmp_path / "x#y" / "mlflow.db") as db:
+        db.execute("CREATE TABLE experiments (id INTEGER)")
+    with pytest.raises(SweepError, match="is not an Optuna study database"):
+        StudyConfig("s", "sqlite:///x#y/mlflow.db").open_storage()
+    assert not (tmp_path / "x").exists()
+
+
+def test_a_trial_is_heartbeaten_while_a_slow_sampler_draws(tmp_path, monkeypatch):
+    """Beaten once before the draw, a draw longer than the grace period had let another
+    worker fail a live trial."""
+    config = StudyConfig("s", f"sqlite:///{tmp_path}/optuna.db", heartbeat_interval=1,
+                         grace_period=2)
+    storage = config.open_storage()
+    study = optuna.create_study(study_name="s", storage=storage)
+    draw = SearchSpace.suggest
+    monkeypatch.setattr(SearchSpace, "suggest",
+                        lambda self, trial: (time.sleep(3.5), draw(self, trial)))
+    with Heartbeat(storage, 1) as beat:
+        _sweeper()._ask(study, storage, SearchSpace.parse({"a": "choice(1, 2)"}, []), beat)
+        with experimental_ok():
+            optuna.storages.fail_stale_trials(study)
+    assert [t.state for t in study.trials] == [TrialState.RUNNING]

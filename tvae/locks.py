@@ -6,14 +6,16 @@ import fcntl
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from urllib.parse import unquote
 
 
 def sqlite_file(url: str) -> str | None:
     """The database file of a `sqlite:///<path>[?query]` URL ("" for none, ":memory:" for
-    SQLite's in-memory one); None for other URLs."""
+    SQLite's in-memory one), %-escapes decoded as SQLAlchemy decodes them; None for other
+    URLs."""
     if not url.startswith("sqlite:///"):
         return None
-    return url.removeprefix("sqlite:///").partition("?")[0]
+    return unquote(url.removeprefix("sqlite:///").partition("?")[0])
 
 
 @contextmanager

@@ -25,6 +25,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import optuna
 from hydra.core.override_parser.overrides_parser import OverridesParser
@@ -92,7 +93,8 @@ class StudyConfig:
     def open_storage(self) -> RDBStorage:
         """The storage with heartbeats on, so that the RUNNING trials of a dead process can be
         told from live ones (see `StaleTrial` for what happens to those)."""
-        check_storage(self.storage, shared=True)
+        # first without the lock: no lock file is left beside another program's database
+        check_storage(self.storage, shared=True, whole=False)
         stale = self.dead_trial()
         import sqlalchemy.exc
 
@@ -100,6 +102,8 @@ class StudyConfig:
         while True:
             try:  # first users race on the schema: sqlite under a lock, servers by retrying
                 with sqlite_creation_lock(self.storage), experimental_ok():
+                    # under the lock: a worker creating the schema writes its tables one by one
+                    check_storage(self.storage, shared=True)
                     return RDBStorage(self.storage, heartbeat_interval=self.heartbeat_interval,
                                       grace_period=self.grace_period,
                                       heartbeat_stale_trial_callback=stale)
@@ -135,10 +139,15 @@ def storage_errors() -> tuple[type[BaseException], ...]:
             sqlalchemy.exc.NoSuchModuleError, ImportError, OSError)
 
 
-def check_storage(storage: str, shared: bool) -> None:
+OPTUNA_TABLES = {"studies", "trials", "version_info"}  # (among others) in every study database
+
+
+def check_storage(storage: str, shared: bool, whole: bool = True) -> None:
     """Refuse a sqlite storage that cannot hold a sweep's study: an in-memory one where other
     processes must reach the study (`shared`: each job would open its own, empty one), or an
-    existing file of other tables (Optuna would add its own to it)."""
+    existing file of other tables (Optuna would add its own to it). `whole`: Optuna's tables
+    must all be there; else some of them will do (before the creation lock: another worker
+    may be creating them one by one)."""
     path = sqlite_file(storage)
     if path is None:
         if storage.startswith("sqlite:") and shared:  # sqlite:// or sqlite:/: in memory
@@ -151,14 +160,14 @@ def check_storage(storage: str, shared: bool) -> None:
                          f"study. Give a file, sqlite:///<path>, or a database server")
     if not path or not Path(path).is_file():
         return
-    try:
-        with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
+    try:  # (the path quoted: a '#' or '?' in it would end the URI's path)
+        with sqlite3.connect(f"file:{quote(path)}?mode=ro", uri=True) as db:
             tables = {row[0] for row in db.execute(
                 "SELECT name FROM sqlite_master WHERE type = 'table'")}
     except sqlite3.DatabaseError as exc:
         raise SweepError(f"study storage {storage!r} (hydra.sweeper.storage) cannot be "
                          f"opened: {exc}") from None
-    if tables and not {"studies", "trials", "version_info"} <= tables:
+    if tables and not (tables >= OPTUNA_TABLES if whole else tables & OPTUNA_TABLES):
         raise SweepError(f"study storage {storage!r} (hydra.sweeper.storage): {path} is not an "
                          f"Optuna study database (it holds the tables {sorted(tables)[:6]}"
                          f"{', ...' if len(tables) > 6 else ''}); give another file")

@@ -170,9 +170,8 @@ class TvaeSweeper(Sweeper):
                             optuna.storages.fail_stale_trials(study)
                         if self._study_full(study):
                             break
-                        trial = self._ask(study, storage, space)
+                        trial = self._ask(study, storage, space, heartbeat)
                         in_flight[trial.number] = self.study_config.trial_id(storage, trial.number)
-                        heartbeat.add(in_flight[trial.number])
                         overrides = space.overrides(trial.params)
                         trial.set_user_attr("overrides", [*flags, *overrides, *hydra_overrides])
                         jobs.start(trial.number, [*overrides, f"+sweep_trial={trial.number}"])
@@ -258,22 +257,28 @@ class TvaeSweeper(Sweeper):
         return len(study.get_trials(deepcopy=False, states=COUNTED)) >= self.max_trials_total
 
     def _ask(self, study: optuna.Study, storage: optuna.storages.RDBStorage,
-             space: SearchSpace) -> optuna.Trial:
+             space: SearchSpace, heartbeat: Heartbeat) -> optuna.Trial:
         """The next trial (a queued one first) with its parameters drawn by a sampler seeded
-        from the configured seed and the trial's number. Numbers are unique in a study, so
-        neither a rerun nor another worker replays a draw, whatever seed each was given, while
-        the same seed and study history still give the same draws."""
+        from the configured seed and the trial's number, in `heartbeat` from the moment it
+        exists (a trial never beaten is never stale: a sweeper killed while its sampler drew
+        had left it RUNNING for good; beaten through the draw, a slow sampler's trial does not
+        look stale). Numbers are unique in a study, so neither a rerun nor another worker
+        replays a draw, whatever seed each was given, while the same seed and study history
+        still give the same draws."""
         with warnings.catch_warnings():  # the heartbeat is ours, not Study.optimize's
             warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed")
             number = study.ask().number  # nothing drawn yet
-        trial_id = self.study_config.trial_id(storage, number)
-        storage.record_heartbeat(trial_id)  # at once: a trial never beaten is never stale
+        trial_id = None
         try:
+            trial_id = self.study_config.trial_id(storage, number)
+            heartbeat.add(trial_id)
             study.sampler = self._sampler(number)
             # a Trial again, for the new sampler's before_trial; then it draws
             trial = optuna.Trial(study, trial_id)
             space.suggest(trial)
-        except Exception as exc:  # the trial exists: not left RUNNING without a heartbeat
+        except Exception as exc:  # the trial exists: not left RUNNING
+            if trial_id is not None:
+                heartbeat.discard(trial_id)
             study.tell(number, state=TrialState.FAIL, skip_if_finished=True)
             if isinstance(exc, ValueError) and "dynamic value space" in str(exc):
                 raise SweepError(f"study {study.study_name!r} drew its parameters from another "
