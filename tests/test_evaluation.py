@@ -340,6 +340,27 @@ def test_compare_checks_every_model_before_scoring_any(tiny_run, make_cfg, tmp_p
     assert scored == []
 
 
+def test_a_fault_while_scoring_keeps_its_traceback(tiny_run, make_cfg, tmp_path,
+                                                   monkeypatch):
+    """Only the input checks print as their message alone: the whole command had been
+    wrapped, so a genuine bug in scoring lost its traceback and exception kind."""
+    from hydra.errors import CompactHydraException
+
+    import tvae.eval
+
+    def bug(*args, **kwargs):
+        raise TypeError("a bug in scoring")
+
+    monkeypatch.setattr(tvae.eval, "evaluate_predictor", bug)
+    cfg = make_cfg(f"ckpt={tiny_run['ckpt']}", *_eval_overrides(tmp_path), config_name="eval")
+    with pytest.raises(TypeError, match="a bug in scoring") as caught:
+        evaluate(cfg)
+    assert not isinstance(caught.value, CompactHydraException)
+    cfg = make_cfg("ckpt=no_such.ckpt", *_eval_overrides(tmp_path), config_name="eval")
+    with pytest.raises(CompactHydraException, match="no_such.ckpt"):  # an input: compact
+        evaluate(cfg)
+
+
 def test_given_past_the_models_horizon_is_an_error():
     p = _line_predictor()
     cfg = OmegaConf.create({"n_given": 5, "given": [5, p.n_steps], "n_samples": 4, "seed": 0,

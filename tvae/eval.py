@@ -23,7 +23,13 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from tvae import metrics, scoring
 from tvae.checkpoint import read_checkpoint
-from tvae.config import CONFIG_DIR, input_errors, instantiate, silence_benign_warnings
+from tvae.config import (
+    CONFIG_DIR,
+    ConfigValueError,
+    input_errors,
+    instantiate,
+    silence_benign_warnings,
+)
 from tvae.forecaster import DataSpec, TooFewObservationsError, flight_arrays
 from tvae.heldout import SeenFlightsError, check_unseen, run_split
 from tvae.predictor import Predictor, load_predictor
@@ -285,15 +291,16 @@ def _log_to_mlflow(tracking_uri: str, experiment: str, run_id: str | None,
 
 def evaluate(cfg: DictConfig) -> dict[str, Any]:
     """Score one model (checkpoint path or MLflow run id); returns its results."""
-    refs = [r for r in (cfg.get("ckpt"), cfg.get("run_id")) if r]
-    if len(refs) != 1:
-        raise ValueError("give exactly one model to evaluate: ckpt=<checkpoint path> or "
-                         "run_id=<MLflow run id>")
-    check_settings(cfg)
-    ckpt, run_id = resolve_model(refs[0], cfg.tracking_uri)
-    predictor = load_predictor(ckpt)
-    test = _flights(cfg)
-    _check_scorable(predictor, ckpt, run_id, cfg, test)
+    with input_errors():  # (a bad setting, data file or checkpoint: its message)
+        refs = [r for r in (cfg.get("ckpt"), cfg.get("run_id")) if r]
+        if len(refs) != 1:
+            raise ValueError("give exactly one model to evaluate: ckpt=<checkpoint path> or "
+                             "run_id=<MLflow run id>")
+        check_settings(cfg)
+        ckpt, run_id = resolve_model(refs[0], cfg.tracking_uri)
+        predictor = load_predictor(ckpt)
+        test = _flights(cfg)
+        _check_scorable(predictor, ckpt, run_id, cfg, test)
     result = evaluate_predictor(predictor, test.flights, cfg, test.ids)
     files = write_outputs({predictor.kind: result}, Path(cfg.output_dir))
     if cfg.log_to_mlflow:
@@ -307,39 +314,39 @@ def compare(cfg: DictConfig) -> dict[str, dict]:
     """Score several models on the same test flights, or gather saved results (e.g. of
     cross-validations, `+results.<name>=<results.json>`); one table, shared figures, and with
     `reference=<name>` every model's error relative to that one's."""
-    models = dict(cfg.get("models") or {})
-    if cfg.get("experiment_tag"):
-        models.update(_tagged_runs(cfg.tracking_uri, cfg.experiment_tag))
-    saved = dict(cfg.get("results") or {})
-    if not models and not saved:
-        raise ValueError("nothing to compare: give +models.<name>=<ckpt or run id>, "
-                         "experiment_tag=<tag> or +results.<name>=<results.json>")
-    check_settings(cfg)
-    reference = cfg.get("reference")
-    if reference and reference not in {*models, *saved}:
-        raise ValueError(f"reference={reference!r} names none of the models compared: "
-                         f"{sorted({*models, *saved})}")
-    robustness = _robustness_rows(cfg.get("robustness"))
-    if robustness and not models:
-        raise ValueError("robustness needs models to run (+models.<name>=...), not saved "
-                         "results")
-    results = {name: _saved_result(path, name) for name, path in saved.items()}
-    given = {name: r["n_given"] for name, r in results.items()} | dict.fromkeys(models,
-                                                                                cfg.n_given)
-    if len(set(given.values())) > 1:
-        raise ValueError(f"the results were scored given different numbers of observations "
-                         f"(n_given {given}): one table compares models on one n_given; "
-                         f"set n_given or evaluate the saved ones again")
-    if models:
-        test = _flights(cfg)
+    with input_errors():  # (a bad setting, data file, results file or checkpoint)
+        models = dict(cfg.get("models") or {})
+        if cfg.get("experiment_tag"):
+            models.update(_tagged_runs(cfg.tracking_uri, cfg.experiment_tag))
+        saved = dict(cfg.get("results") or {})
+        if not models and not saved:
+            raise ValueError("nothing to compare: give +models.<name>=<ckpt or run id>, "
+                             "experiment_tag=<tag> or +results.<name>=<results.json>")
+        check_settings(cfg)
+        reference = cfg.get("reference")
+        if reference and reference not in {*models, *saved}:
+            raise ValueError(f"reference={reference!r} names none of the models compared: "
+                             f"{sorted({*models, *saved})}")
+        robustness = _robustness_rows(cfg.get("robustness"))
+        if robustness and not models:
+            raise ValueError("robustness needs models to run (+models.<name>=...), not saved "
+                             "results")
+        results = {name: _saved_result(path, name) for name, path in saved.items()}
+        given = {name: r["n_given"] for name, r in results.items()} | dict.fromkeys(models,
+                                                                                    cfg.n_given)
+        if len(set(given.values())) > 1:
+            raise ValueError(f"the results were scored given different numbers of observations "
+                             f"(n_given {given}): one table compares models on one n_given; "
+                             f"set n_given or evaluate the saved ones again")
+        test = _flights(cfg) if models else None
         predictors = {}
         for name, ref in models.items():  # every model checked before any is scored
             ckpt, run_id = resolve_model(ref, cfg.tracking_uri)
             predictors[name] = (ckpt, load_predictor(ckpt))
             _check_scorable(predictors[name][1], ckpt, run_id, cfg, test)
-        for name, (ckpt, predictor) in predictors.items():
-            log.info("evaluating %s (%s)", name, ckpt)
-            results[name] = evaluate_predictor(predictor, test.flights, cfg, test.ids)
+    for name, (ckpt, predictor) in predictors.items():
+        log.info("evaluating %s (%s)", name, ckpt)
+        results[name] = evaluate_predictor(predictor, test.flights, cfg, test.ids)
     out = Path(cfg.output_dir)
     files = write_outputs(results, out)
     if reference:
@@ -395,15 +402,18 @@ def cross_validate(cfg: DictConfig) -> dict[str, Any]:
     from datamodules.loaders import load_flights
     from tvae.train import run_training  # training is what cross-validation repeats
 
-    settings = OmegaConf.merge({"n_given": cfg.n_given, "n_samples": cfg.n_samples}, cfg.eval)
-    check_settings(settings)
-    data = instantiate(cfg, "data")
-    if not isinstance(data, RealDataModule):
-        raise ValueError("eval.folds cross-validates recorded flights: use data=real (a "
-                         "simulator gives as many test flights as asked, data.n_test)")
-    if data.split_file:
-        raise ValueError("data.split_file fixes one test set; cross-validation makes its own")
-    _, ids, _ = load_flights(data.path, **data.read_args)
+    with input_errors():  # (a bad setting or data file: its message)
+        settings = OmegaConf.merge({"n_given": cfg.n_given, "n_samples": cfg.n_samples},
+                                   cfg.eval)
+        check_settings(settings)
+        data = instantiate(cfg, "data")
+        if not isinstance(data, RealDataModule):
+            raise ValueError("eval.folds cross-validates recorded flights: use data=real (a "
+                             "simulator gives as many test flights as asked, data.n_test)")
+        if data.split_file:
+            raise ValueError("data.split_file fixes one test set; cross-validation makes its "
+                             "own")
+        _, ids, _ = load_flights(data.path, **data.read_args)
     out = Path(cfg.paths.output_dir)
     parts, predictor = [], None
     for i, test_ids in enumerate(scoring.kfold_splits(ids, int(settings.folds), settings.seed)):
@@ -417,7 +427,8 @@ def cross_validate(cfg: DictConfig) -> dict[str, Any]:
         log.info("fold %d of %d: %d test flights", i + 1, settings.folds, len(test_ids))
         trained = run_training(fold)
         if trained.best_checkpoint is None:
-            raise ValueError("cross-validation needs the checkpoint callback (callbacks=default)")
+            raise ConfigValueError("cross-validation needs the checkpoint callback "
+                                   "(callbacks=default)")
         predictor = load_predictor(trained.best_checkpoint)
         test = _flights(fold)
         parts.append(score_predictor(predictor, test.flights, test.ids, settings))
@@ -498,8 +509,7 @@ def _tagged_runs(tracking_uri: str, tag: str) -> dict[str, str]:
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="eval")
 def main(cfg: DictConfig) -> float:
     try:
-        with input_errors():
-            return evaluate(cfg)["error_mean"]
+        return evaluate(cfg)["error_mean"]
     except SeenFlightsError as exc:
         raise SystemExit(f"tvae-eval: {exc}") from None
 
@@ -507,16 +517,14 @@ def main(cfg: DictConfig) -> float:
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="compare")
 def compare_main(cfg: DictConfig) -> None:
     try:
-        with input_errors():
-            compare(cfg)
+        compare(cfg)
     except SeenFlightsError as exc:
         raise SystemExit(f"tvae-compare: {exc}") from None
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="cv")
 def cv_main(cfg: DictConfig) -> float:
-    with input_errors():
-        return cross_validate(cfg)["error_mean"]
+    return cross_validate(cfg)["error_mean"]
 
 
 if __name__ == "__main__":
