@@ -15,6 +15,7 @@ from tvae.eval import compare, evaluate, evaluate_predictor
 from tvae.forecast import Forecast
 from tvae.forecaster import ForecasterConfig
 from tvae.predictor import Predictor
+from tvae.streams import trajectory_seeds
 
 
 def _forecast(mean, cov, noise=1e-12):
@@ -145,7 +146,7 @@ def test_every_flight_gets_its_own_draws_whatever_the_batch(predictor):
         np.testing.assert_allclose(together[i], apart[i], rtol=1e-5, atol=1e-5)
     # the same flight twice: its own draws each time (its index), not the batch's
     assert not np.allclose(together[0], together[5], atol=1e-3)
-    assert ev.flight_seeds(4, [0, 5]) != ev.flight_seeds(5, [0, 5])
+    assert trajectory_seeds(4, [0, 5]) != trajectory_seeds(5, [0, 5])
 
 
 @pytest.mark.parametrize("camera", ["dropped frames", "faster than the grid"])

@@ -134,6 +134,27 @@ def test_training_lowers_the_prediction_error(make_cfg, tmp_path):
     assert after < 0.25, after  # metres, 30 observations given, 60 steps ahead at most
 
 
+def test_validation_gives_each_window_its_own_draws_the_same_every_epoch(make_cfg):
+    """One seed for a validation batch had given all its windows the same draws: their
+    Monte-Carlo errors moved together in val/err_mean, the best checkpoint's and a sweep's
+    score."""
+    cfg = make_cfg(*TINY)
+    dm = hydra.utils.instantiate(cfg.data)
+    dm.setup()
+    model = hydra.utils.instantiate(cfg.model, data=dm.spec.as_dict())
+    x = dm.test_flights[0].positions
+    steps = model.forecaster.config.n_steps
+    values = torch.zeros(2, steps, 3)
+    values[:, :20] = torch.as_tensor(x[:20], dtype=torch.float32)
+    mask = torch.zeros(2, steps, dtype=torch.bool)
+    mask[:, :20] = True
+    batch = {"values": values, "mask": mask}  # the same window twice
+    err, _ = model.prediction_errors(batch, 10, seed=3)
+    assert not torch.allclose(err[0, 10:20], err[1, 10:20])
+    again, _ = model.prediction_errors(batch, 10, seed=3)
+    torch.testing.assert_close(again, err)  # the same draws next epoch
+
+
 def test_cli_entry_point_runs_and_returns_the_metric(tmp_path):
     out = subprocess.run(
         [sys.executable, "-m", "tvae.train", *TINY, "logger=none", "test=false",

@@ -8,7 +8,7 @@ the validation flights, pooled over several numbers of given observations. The s
 fixed seeds (common random numbers), so coverage is a step function of τ, increasing over the
 useful range (not always far outside it: a very wide latent spread can decode to trajectories
 whose sample mean moves away); a bracket around nominal is found by doubling or halving τ, then
-bisected in log τ. Every flight gets its own draws (`tvae.metrics.flight_seeds`), and the
+bisected in log τ. Every flight gets its own draws (`tvae.streams.trajectory_seeds`), and the
 coverage is pooled over `repeats` seeds, aiming at its expectation over draws (with one
 seed's draws for every flight, they had shifted the coverage of all flights together, by ~2
 points on the MPI flights). A calibrated checkpoint is

@@ -15,6 +15,7 @@ import numpy as np
 
 from tvae.forecast import Forecast
 from tvae.predictor import Predictor
+from tvae.streams import trajectory_seeds
 
 # Nominal coverage of a calibrated Gaussian: per-axis ±kσ intervals and 3-D Mahalanobis balls.
 NOMINAL = {"axis_1sigma": 0.6827, "axis_2sigma": 0.9545, "ball_1sigma": 0.1987,
@@ -95,27 +96,16 @@ def forecast_usable(
 ) -> Iterator[tuple[int, Forecast, np.ndarray, float]]:
     """(index, forecast, observed future, time of the last given observation) of each flight
     of `usable_flights`, given its first `n_given` observations, predicted `batch_size`
-    flights at a time, each from its own draws (`flight_seeds`)."""
+    flights at a time, each from its own draws (`tvae.streams.trajectory_seeds`)."""
     order = list(queries)
     for start in range(0, len(order), batch_size):
         chunk = order[start:start + batch_size]
         forecasts = predictor.predict_batch(
             [queries[i][0][:n_given] for i in chunk], [queries[i][1][:n_given] for i in chunk],
             [queries[i][0][n_given:] for i in chunk], n_samples=n_samples,
-            seed=flight_seeds(seed, chunk), t_start=[queries[i][0][0] for i in chunk])
+            seed=trajectory_seeds(seed, chunk), t_start=[queries[i][0][0] for i in chunk])
         for i, forecast in zip(chunk, forecasts, strict=True):
             yield i, forecast, queries[i][1][n_given:], float(queries[i][0][n_given - 1])
-
-
-def flight_seeds(seed: int, flights: Sequence[int]) -> list[int]:
-    """A seed per flight, from the evaluation's seed and the flight's index: every flight gets
-    its own draws. (With one seed for a batch every flight of it had the same draws, so their
-    Monte-Carlo errors did not average out over flights and a bootstrap over flights left
-    them out: headline numbers moved by a third to a half of their interval's half-width with
-    the seed.)
-    The same flight and seed give the same draws whatever the batch."""
-    return [int(np.random.SeedSequence([seed, i]).generate_state(1, np.uint64)[0])
-            for i in flights]
 
 
 def forecast_flights(

@@ -14,7 +14,7 @@ Reproducibility: with `seed`, a trajectory's samples depend on the seed and that
 only, so `predict_batch(..., seed=s)[i]` equals `predict(..., seed=s)` for trajectory i (to
 float32 rounding: a batch's products may round differently), and with one seed per trajectory
 `predict_batch(..., seed=[s_0, s_1, ...])[i]` equals `predict(..., seed=s_i)`: each trajectory
-its own draws, as evaluation gives every flight (`tvae.metrics.flight_seeds`).
+its own draws, as evaluation gives every flight (`tvae.streams.trajectory_seeds`).
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
-"""Random streams for unseeded predictions (seeded from the OS once, not once per call), and
-the standard-normal draws of a batch of trajectories, seeded or not (`batch_normal`).
+"""Random streams for unseeded predictions (seeded from the OS once, not once per call), the
+standard-normal draws of a batch of trajectories, seeded or not (`batch_normal`), and a seed
+per trajectory for draws of its own (`trajectory_seeds`).
 
 Seeding a generator from the OS costs more than drawing a small prediction's noise, so
 unseeded calls continue one stream. A stream must not be shared by accident, though: a
@@ -77,3 +78,14 @@ def batch_normal(shape: tuple[int, ...], generator: Seeded | None, device: torch
         raise ValueError(f"need one generator per trajectory, got {len(generator)} for {batch}")
     return torch.cat([torch.randn((n_samples, 1, *tail), generator=g, device=device)
                       for g in generator], dim=1)
+
+
+def trajectory_seeds(seed: int, indices: Sequence[int]) -> list[int]:
+    """A seed per trajectory from a run's seed and the trajectory's index, for draws of its
+    own (`Predictor.predict_batch` with one seed each). With one seed for a batch every
+    trajectory of it had the same draws, so their Monte-Carlo errors did not average out over
+    flights, and a bootstrap over flights left them out: evaluation's headline numbers moved
+    by a third to a half of their interval's half-width with the seed. The same index and
+    seed give the same draws whatever the batch."""
+    return [int(np.random.SeedSequence([seed, i]).generate_state(1, np.uint64)[0])
+            for i in indices]

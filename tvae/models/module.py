@@ -18,6 +18,7 @@ from lightning.pytorch.strategies import Strategy
 from tvae.checkpoint import FORMAT_KEY, FORMAT_VERSION
 from tvae.finetune import Pretrained, with_scaling
 from tvae.forecaster import build_forecaster
+from tvae.streams import trajectory_seeds
 
 # Validation: mean future error at these steps ahead of the last given observation.
 VAL_HORIZONS = (1, 10, 50, 100, 150)
@@ -166,8 +167,12 @@ class ForecastModule(L.LightningModule):
         values, mask = batch["values"], batch["mask"]
         steps = torch.arange(mask.shape[1], device=mask.device)
         given = mask & (steps < n_given)
-        gen = torch.Generator(device=values.device).manual_seed(seed)
-        mean = self.forecaster.sample(values, given, n_samples, gen).mean(0)  # (B, T, D)
+        # each window its own draws, the same every epoch (common random numbers across
+        # epochs, for the best checkpoint; one seed for the batch had made its windows'
+        # Monte-Carlo errors move together)
+        gens = [torch.Generator(device=values.device).manual_seed(s)
+                for s in trajectory_seeds(seed, range(len(values)))]
+        mean = self.forecaster.sample(values, given, n_samples, gens).mean(0)  # (B, T, D)
         err = torch.linalg.vector_norm(mean - values, dim=-1)
         return err, mask & (steps >= n_given)
 
