@@ -1,6 +1,8 @@
 """Loading recorded flights: every bad-input case, legacy npz, splits, the shipped MPI data."""
 
 import json
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -233,6 +235,14 @@ def test_eval_and_calibration_refuse_flights_the_model_has_seen(make_cfg, tmp_pa
                                                r"the model's run did .*its train, val, test"):
         train(make_cfg(*data, "data.seed=1", "debug=tiny", "trainer.max_epochs=2",
                        f"ckpt_path={tmp_path / 'run/checkpoints/last.ckpt'}"))
+    # and `tvae-train` says so in one line (it had printed the traceback up to the check)
+    out = subprocess.run([sys.executable, "-m", "tvae.train", *data, "data.seed=1", "debug=tiny",
+                          "logger=none", f"paths.root_dir={tmp_path / 'cli'}",
+                          f"ckpt_path={tmp_path / 'run/checkpoints/last.ckpt'}"],
+                         capture_output=True, text=True, cwd=tmp_path)
+    assert out.returncode == 1
+    assert "tvae-train: ckpt_path=" in out.stderr and "its train, val, test" in out.stderr
+    assert "Traceback" not in out.stderr and 'File "' not in out.stderr, out.stderr[-3000:]
 
     # the same recordings elsewhere (another machine, a copy) are known by their digest
     copy = tmp_path / "copy.csv"

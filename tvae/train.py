@@ -40,6 +40,7 @@ from tvae.heldout import (
     PRETRAINED,
     SET_ASIDE_SUFFIX,
     SPLIT_FILE,
+    SeenFlightsError,
     check_same_split,
     pretrained_split,
     run_split,
@@ -431,7 +432,10 @@ def main(cfg: DictConfig) -> float | list[float] | None:
     trial = SweepTrial.of_job(cfg)
     if trial is not None:
         return trial.run(cfg, run_training)
-    metrics = run_training(cfg).metrics
+    try:
+        metrics = run_training(cfg).metrics
+    except SeenFlightsError as exc:  # (resuming on another split: the settings to give)
+        raise SystemExit(f"tvae-train: {exc}") from None
     value = metrics.get(f"best/{cfg.optimized_metric}", metrics.get(cfg.optimized_metric))
     log.info("%s = %s", cfg.optimized_metric, value)
     return value
