@@ -691,3 +691,25 @@ def test_a_trial_is_heartbeaten_while_a_slow_sampler_draws(tmp_path, monkeypatch
         with experimental_ok():
             optuna.storages.fail_stale_trials(study)
     assert [t.state for t in study.trials] == [TrialState.RUNNING]
+
+
+def test_a_pruner_watching_an_unlogged_metric_stops_at_the_sanity_check():
+    """The check had waited for the first training epoch's validation; the sanity check's
+    scores (of the untrained model) are never reported to the pruner."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from tvae.sweep_job import MissingObjectiveError, TrialCallback
+
+    trial = optuna.create_study().ask()
+    logged = {"val/err_mean": torch.tensor(0.5), "val/loss": torch.tensor(-3.0)}
+    sanity = SimpleNamespace(sanity_checking=True, callback_metrics=logged, current_epoch=0)
+    with pytest.raises(MissingObjectiveError, match=r"watches 'val/err_men', which validation "
+                                                    r"does not log; it logs \['val/err_mean'"):
+        TrialCallback(trial, "val/err_men").on_validation_end(sanity, None)
+    TrialCallback(trial, "val/err_mean").on_validation_end(sanity, None)
+    assert trial.storage.get_trial(trial._trial_id).intermediate_values == {}
+    epoch = SimpleNamespace(sanity_checking=False, callback_metrics=logged, current_epoch=0)
+    TrialCallback(trial, "val/err_mean").on_validation_end(epoch, None)
+    assert trial.storage.get_trial(trial._trial_id).intermediate_values == {0: 0.5}

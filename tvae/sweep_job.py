@@ -86,7 +86,8 @@ class TrialCallback(L.Callback):
     path when training starts (a retry resumes from it); after every validation epoch reports
     `monitor` as the trial's intermediate value and raises optuna.TrialPruned when the
     study's pruner says so (`monitor` None: no reports, as for multi-objective studies, which
-    Optuna cannot prune)."""
+    Optuna cannot prune). A `monitor` that validation does not log stops the run at the sanity
+    check (MissingObjectiveError)."""
 
     def __init__(self, trial: optuna.Trial, monitor: str | None) -> None:
         self.trial = trial
@@ -111,13 +112,15 @@ class TrialCallback(L.Callback):
     on_train_epoch_start = on_train_end = _record_last
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        if self.monitor is None or trainer.sanity_checking:
+        if self.monitor is None:
             return
         metric = trainer.callback_metrics.get(self.monitor)
-        if metric is None:
+        if metric is None:  # (found by the sanity check already, before any training step)
             raise MissingObjectiveError(f"the pruner watches {self.monitor!r}, which "
                                         f"validation does not log; it logs "
                                         f"{sorted(trainer.callback_metrics)}")
+        if trainer.sanity_checking:  # (the untrained model's score: not the trial's)
+            return
         value, epoch = float(metric), trainer.current_epoch
         self.trial.report(value, step=epoch)
         if self.trial.should_prune():
