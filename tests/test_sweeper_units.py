@@ -705,11 +705,11 @@ def test_a_pruner_watching_an_unlogged_metric_stops_at_the_sanity_check():
     trial = optuna.create_study().ask()
     logged = {"val/err_mean": torch.tensor(0.5), "val/loss": torch.tensor(-3.0)}
     sanity = SimpleNamespace(sanity_checking=True, callback_metrics=logged, current_epoch=0)
-    with pytest.raises(MissingObjectiveError, match=r"watches 'val/err_men', which validation "
-                                                    r"does not log; it logs \['val/err_mean'"):
-        TrialCallback(trial, "val/err_men").on_validation_end(sanity, None)
-    TrialCallback(trial, "val/err_mean").on_validation_end(sanity, None)
+    with pytest.raises(MissingObjectiveError, match=r"objective 'val/err_men' is not logged by "
+                                                    r"validation, which logs \['val/err_mean'"):
+        TrialCallback(trial, ["val/err_men"]).on_validation_end(sanity, None)
+    TrialCallback(trial, ["val/err_mean"]).on_validation_end(sanity, None)
     assert trial.storage.get_trial(trial._trial_id).intermediate_values == {}
     epoch = SimpleNamespace(sanity_checking=False, callback_metrics=logged, current_epoch=0)
-    TrialCallback(trial, "val/err_mean").on_validation_end(epoch, None)
+    TrialCallback(trial, ["val/err_mean"]).on_validation_end(epoch, None)
     assert trial.storage.get_trial(trial._trial_id).intermediate_values == {0: 0.5}

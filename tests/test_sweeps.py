@@ -275,10 +275,38 @@ def test_a_misspelt_objective_stops_the_sweep_after_its_first_trial(tmp_path, mo
                    f"hydra.sweeper.storage={storage}", "hydra.sweeper.n_trials=3",
                    "sweep_max_failure_rate=1.0", f"hydra.sweep.dir={tmp_path}/sweep")
     assert stopped.value.code == 1
-    assert ("sweep stopped: trial 0 cannot be scored: the pruner watches 'val/err_men', which "
-            "validation does not log") in capsys.readouterr().err
+    assert ("sweep stopped: trial 0 cannot be scored: objective 'val/err_men' is not logged by "
+            "validation") in capsys.readouterr().err
     trials = optuna.load_study(study_name="hopeless", storage=storage).trials
     assert [t.state for t in trials] == [TrialState.FAIL]
+
+
+def test_only_validation_objectives_are_watched_and_each_is_checked_at_the_sanity_check(
+        tmp_path, monkeypatch, capsys):
+    """A single objective that validation does not log by design (a cost) had been watched by
+    the pruner and failed every trial; a misspelt validation objective of a two-objective
+    study had been found only once the whole trial had trained."""
+    storage = f"sqlite:///{tmp_path}/optuna.db"
+    sweep_here(monkeypatch, tmp_path, "hparams_search=hopeless", TEST_SWEEPS, *JOB,
+               "logger=none", "hydra.sweeper.objectives=[cost/predict_flops]",
+               f"hydra.sweeper.storage={storage}", "hydra.sweeper.n_trials=1",
+               f"hydra.sweep.dir={tmp_path}/cost")
+    (trial,) = optuna.load_study(study_name="hopeless", storage=storage).trials
+    assert trial.state == TrialState.COMPLETE
+    assert trial.value == prediction_flops(trial.user_attrs["checkpoint"])
+
+    with pytest.raises(SystemExit) as stopped:
+        sweep_here(monkeypatch, tmp_path, "hparams_search=tvae_pareto", *JOB, "logger=none",
+                   "hydra.sweeper.objectives=[val/err_men,cost/predict_flops]",
+                   "hydra.sweeper.study_name=pair", f"hydra.sweeper.storage={storage}",
+                   "hydra.sweeper.n_trials=2", "sweep_max_failure_rate=1.0",
+                   f"hydra.sweep.dir={tmp_path}/pair")
+    assert stopped.value.code == 1
+    assert ("trial 0 cannot be scored: objective 'val/err_men' is not logged by validation, "
+            "which logs ['val/err_h1'") in capsys.readouterr().err
+    (trial,) = optuna.load_study(study_name="pair", storage=storage).trials
+    assert trial.state == TrialState.FAIL
+    assert not list((tmp_path / "pair").rglob("*.ckpt"))  # stopped before the first epoch ended
 
 
 def test_a_study_at_its_cap_retries_a_dead_workers_trial_instead_of_counting_it(

@@ -3,7 +3,7 @@
 The sweeper passes the trial's number as `+sweep_trial=<number>`; study and storage are in the
 job's own `hydra.sweeper` config. From then on the job owns the trial, through the shared
 storage, wherever it runs (in the sweeper's process, in a slot process, on another machine): it
-beats the trial's heartbeat, reports the monitored metric to the pruner every validation epoch,
+beats the trial's heartbeat, reports a validation objective to the pruner every validation epoch,
 records its MLflow run and checkpoints on the trial, and tells Optuna how it ended. A retry
 of a trial whose job died (`tvae.sweeps.StaleTrial`) resumes from that job's last checkpoint
 when the file is on this machine, in the same MLflow run; elsewhere it starts afresh.
@@ -76,6 +76,7 @@ def prediction_flops(checkpoint: str, n_given: int = 30, n_samples: int = 30) ->
     return float(counter.get_total_flops())
 
 
+VALIDATION = "val/"  # the metrics that validation logs (and a pruner can watch) start so
 # objectives computed from the trained model rather than read from the run's metrics
 COSTS: dict[str, Callable[[str], float]] = {"cost/predict_flops": prediction_flops}
 
@@ -83,15 +84,17 @@ COSTS: dict[str, Callable[[str], float]] = {"cost/predict_flops": prediction_flo
 class TrialCallback(L.Callback):
     """Ties the Lightning run to its Optuna trial: records the MLflow run on the trial as soon
     as the trainer sets up (fit, or validate for a fitted model), and the last checkpoint's
-    path when training starts (a retry resumes from it); after every validation epoch reports
-    `monitor` as the trial's intermediate value and raises optuna.TrialPruned when the
-    study's pruner says so (`monitor` None: no reports, as for multi-objective studies, which
-    Optuna cannot prune). A `monitor` that validation does not log stops the run at the sanity
-    check (MissingObjectiveError)."""
+    path when training starts (a retry resumes from it). The objectives named as validation
+    metrics (VALIDATION, e.g. val/err_mean) must be logged by validation: one that is not stops
+    the run at the sanity check, before any training step (MissingObjectiveError). A single
+    such objective is reported after every validation epoch as the trial's intermediate value,
+    and optuna.TrialPruned raised when the study's pruner says so; other objectives (costs,
+    test metrics, or several, which Optuna cannot prune) are not reported."""
 
-    def __init__(self, trial: optuna.Trial, monitor: str | None) -> None:
+    def __init__(self, trial: optuna.Trial, objectives: Sequence[str]) -> None:
         self.trial = trial
-        self.monitor = monitor
+        self.validated = [name for name in objectives if name.startswith(VALIDATION)]
+        self.monitor = objectives[0] if len(objectives) == 1 and self.validated else None
         self.mlflow: MLFlowLogger | None = None
         self._last = ""
 
@@ -112,16 +115,14 @@ class TrialCallback(L.Callback):
     on_train_epoch_start = on_train_end = _record_last
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        if self.monitor is None:
+        logged = trainer.callback_metrics  # (the sanity check's too)
+        for name in self.validated:
+            if name not in logged:
+                raise MissingObjectiveError(f"objective {name!r} is not logged by validation, "
+                                            f"which logs {sorted(logged)}")
+        if self.monitor is None or trainer.sanity_checking:  # (the untrained model's score)
             return
-        metric = trainer.callback_metrics.get(self.monitor)
-        if metric is None:  # (found by the sanity check already, before any training step)
-            raise MissingObjectiveError(f"the pruner watches {self.monitor!r}, which "
-                                        f"validation does not log; it logs "
-                                        f"{sorted(trainer.callback_metrics)}")
-        if trainer.sanity_checking:  # (the untrained model's score: not the trial's)
-            return
-        value, epoch = float(metric), trainer.current_epoch
+        value, epoch = float(logged[self.monitor]), trainer.current_epoch
         self.trial.report(value, step=epoch)
         if self.trial.should_prune():
             raise optuna.TrialPruned(f"pruned after epoch {epoch}: {self.monitor}={value:.4g}")
@@ -189,7 +190,7 @@ class SweepTrial:
         resumed = self._resume_retry(cfg)
         trial = optuna.Trial(self.study, self.trial_id)
         trial.set_user_attr(DATA_ARGUMENTS, data_arguments(cfg, "eval"))
-        tracker = TrialCallback(trial, self.objectives[0] if len(self.objectives) == 1 else None)
+        tracker = TrialCallback(trial, self.objectives)
         with Heartbeat(self.storage, self.heartbeat_interval) as heartbeat:
             heartbeat.add(self.trial_id)
             try:
