@@ -694,8 +694,9 @@ def test_a_trial_is_heartbeaten_while_a_slow_sampler_draws(tmp_path, monkeypatch
 
 
 def test_a_pruner_watching_an_unlogged_metric_stops_at_the_sanity_check():
-    """The check had waited for the first training epoch's validation; the sanity check's
-    scores (of the untrained model) are never reported to the pruner."""
+    """The check had waited for the first training epoch's validation, though a sanity check of
+    every validation batch tells as much; the sanity check's scores (of the untrained model)
+    are never reported to the pruner."""
     from types import SimpleNamespace
 
     import torch
@@ -704,11 +705,15 @@ def test_a_pruner_watching_an_unlogged_metric_stops_at_the_sanity_check():
 
     trial = optuna.create_study().ask()
     logged = {"val/err_mean": torch.tensor(0.5), "val/loss": torch.tensor(-3.0)}
-    sanity = SimpleNamespace(sanity_checking=True, callback_metrics=logged, current_epoch=0)
+    sanity = SimpleNamespace(sanity_checking=True, callback_metrics=logged, current_epoch=0,
+                             num_sanity_val_batches=[2], num_val_batches=[2])
     with pytest.raises(MissingObjectiveError, match=r"objective 'val/err_men' is not logged by "
                                                     r"validation, which logs \['val/err_mean'"):
         TrialCallback(trial, ["val/err_men"]).on_validation_end(sanity, None)
     TrialCallback(trial, ["val/err_mean"]).on_validation_end(sanity, None)
+    # a sanity check of 2 of 3 batches: a horizon that no window of those reached is no typo
+    partial = SimpleNamespace(**{**vars(sanity), "num_val_batches": [3]})
+    TrialCallback(trial, ["val/err_h100"]).on_validation_end(partial, None)
     assert trial.storage.get_trial(trial._trial_id).intermediate_values == {}
     epoch = SimpleNamespace(sanity_checking=False, callback_metrics=logged, current_epoch=0)
     TrialCallback(trial, ["val/err_mean"]).on_validation_end(epoch, None)

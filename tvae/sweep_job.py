@@ -86,7 +86,8 @@ class TrialCallback(L.Callback):
     as the trainer sets up (fit, or validate for a fitted model), and the last checkpoint's
     path when training starts (a retry resumes from it). The objectives named as validation
     metrics (VALIDATION, e.g. val/err_mean) must be logged by validation: one that is not stops
-    the run at the sanity check, before any training step (MissingObjectiveError). A single
+    the run at the first whole validation (MissingObjectiveError), the sanity check where it
+    ran every validation batch, before any training step. A single
     such objective is reported after every validation epoch as the trial's intermediate value,
     and optuna.TrialPruned raised when the study's pruner says so; other objectives (costs,
     test metrics, or several, which Optuna cannot prune) are not reported."""
@@ -115,9 +116,13 @@ class TrialCallback(L.Callback):
     on_train_epoch_start = on_train_end = _record_last
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        logged = trainer.callback_metrics  # (the sanity check's too)
+        logged = trainer.callback_metrics
+        # the validation windows are the same every epoch: what a whole validation does not
+        # log it never will (the sanity check's is whole where it ran every batch)
+        whole = not trainer.sanity_checking or \
+            trainer.num_sanity_val_batches == trainer.num_val_batches
         for name in self.validated:
-            if name not in logged:
+            if whole and name not in logged:
                 raise MissingObjectiveError(f"objective {name!r} is not logged by validation, "
                                             f"which logs {sorted(logged)}")
         if self.monitor is None or trainer.sanity_checking:  # (the untrained model's score)
