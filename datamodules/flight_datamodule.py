@@ -87,7 +87,8 @@ class _EvalBatches(IterableDataset):
                              "each needs at least one (more flights or fewer devices)")
         n_batches = math.ceil(math.ceil(n / world_size) / max_size)
         own = torch.arange(rank, n, world_size)
-        self.batches = [{k: v[rows] for k, v in batch.items()}
+        # "window": each window's index among all processes' (its draws: ForecastModule)
+        self.batches = [{**{k: v[rows] for k, v in batch.items()}, "window": rows}
                         for rows in torch.tensor_split(own, n_batches)]
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:

@@ -103,10 +103,10 @@ def test_one_mlflow_run_one_set_of_checkpoints_one_value_everywhere(ddp_run):
 
 def test_validation_metrics_equal_the_single_process_ones(ddp_run, tmp_path):
     """The last checkpoint was saved right after the last validation, whose metrics were logged
-    by rank 0. val/kl (closed form) equals one process's validation of all 5 flights. val/err_mean
-    is a Monte-Carlo estimate whose draws depend on the batch (seeded by its index), so it is
-    rebuilt from one process's validation of each rank's share (3 and 2 flights): it is their
-    mean weighted by scored steps, not the plain mean of the two."""
+    by rank 0. They equal one process's validation of all 5 flights: val/kl (closed form), and
+    val/err_mean too, a Monte-Carlo estimate whose draws follow each window's index among all
+    (seeds from the batch had given rank 1's windows rank 0's draws); it is the mean of the
+    ranks' shares (3 and 2 flights) weighted by scored steps, not the plain mean of the two."""
     cfg = compose_config(tmp_path, list(DDP_RUN))
     dm = instantiate(cfg, "data")
     dm.setup("fit")
@@ -123,6 +123,7 @@ def test_validation_metrics_equal_the_single_process_ones(ddp_run, tmp_path):
     future = dm.val_batch["mask"] & (torch.arange(dm.n_steps) >= model.hparams.val_given)
     counts = [int(future[rank::2].sum()) for rank in (0, 1)]
     weighted = sum(m * c for m, c in zip(shares, counts, strict=True)) / sum(counts)
+    assert weighted == pytest.approx(single["val/err_mean"], rel=1e-5)
     assert weighted != pytest.approx(sum(shares) / 2, rel=1e-3)  # the weights matter here
 
     client = mlflow.MlflowClient(f"sqlite:///{ddp_run}/mlruns/mlflow.db")
@@ -132,4 +133,4 @@ def test_validation_metrics_equal_the_single_process_ones(ddp_run, tmp_path):
         return max(client.get_metric_history(run.info.run_id, name), key=lambda m: m.step).value
 
     assert logged("val/kl") == pytest.approx(single["val/kl"], rel=1e-5)
-    assert logged("val/err_mean") == pytest.approx(weighted, rel=1e-5)
+    assert logged("val/err_mean") == pytest.approx(single["val/err_mean"], rel=1e-5)

@@ -173,6 +173,8 @@ def test_evaluation_windows_are_split_once_in_equal_numbers_of_batches():
     scored = sorted(i for s in shares for b in s for i in b["cut"].tolist())
     assert scored == list(range(7))
     assert all(len(b["cut"]) == len(b["values"]) for s in shares for b in s)
+    # each window keeps its index among all (the draws it is scored with follow it)
+    assert all(b["window"].tolist() == b["cut"].tolist() for s in shares for b in s)
     (whole,) = _EvalBatches(batch, "validation")
     assert whole["cut"].tolist() == list(range(7))
     with pytest.raises(ValueError, match="7 test windows cannot be shared by 8 processes"):
