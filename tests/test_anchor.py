@@ -227,3 +227,24 @@ def test_tvae_calibrate_anchors_first_when_asked(tiny_run, make_cfg, tmp_path, c
     assert config["anchor_given"] == [10, 30] and config["latent_temperature"] == 0.7
     assert tvae.load_predictor(out).forecaster.anchor is not None
 
+
+
+def test_the_fits_draw_their_own_streams_not_the_evaluations(tiny_run, monkeypatch):
+    """The anchor's blend and the calibration, fitted on validation flight i, had used the
+    very latent draws that tvae-eval (same seed) scores test flight i with."""
+    from tvae import metrics
+    from tvae.calibration import set_temperature
+
+    asked: list[str] = []
+    real = metrics.trajectory_seeds
+    monkeypatch.setattr(metrics, "trajectory_seeds",
+                        lambda seed, indices, stream: asked.append(stream) or
+                        real(seed, indices, stream))
+    cfg = tiny_run["cfg"]
+    config, state = tvae_parts(read_checkpoint(tiny_run["ckpt"]), "tiny")
+    train, val = _flights(cfg, "train"), _flights(cfg, "val")
+    fit_anchor(config, state, train, val, given=(10,), n_samples=4)
+    assert asked and set(asked) == {"anchor"}
+    asked.clear()
+    set_temperature(config, state, val, 1.0, given=(10,), n_samples=4, repeats=1)
+    assert asked and set(asked) == {"calibration"}

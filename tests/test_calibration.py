@@ -56,10 +56,12 @@ def val_flights(tiny_run):
     return _val_flights(tiny_run["cfg"])
 
 
-def _coverage(ckpt: Path, flights, seed: int = 0) -> float:
-    """Per-axis ±1σ coverage as tvae-eval computes it, pooled over GIVEN."""
+def _coverage(ckpt: Path, flights, seed: int = 0, stream: str = "calibration") -> float:
+    """Per-axis ±1σ coverage as tvae-eval computes it, pooled over GIVEN, from the draws of
+    `stream` (the calibration's own, unless tvae-eval's: "evaluation")."""
     p = load_predictor(ckpt)
-    scores = metrics.concat([metrics.forecast_flights(p, flights, n, 30, seed) for n in GIVEN])
+    scores = metrics.concat([metrics.forecast_flights(p, flights, n, 30, seed, stream=stream)
+                             for n in GIVEN])
     return metrics.coverage(scores)["axis_1sigma"]
 
 
@@ -87,6 +89,8 @@ def test_fitted_temperature_makes_validation_coverage_nominal(tiny_run, val_flig
     assert load_predictor(out).config.latent_temperature == result.temperature
     assert _coverage(out, val_flights) == pytest.approx(result.after)
     assert _coverage(ckpt, val_flights) == pytest.approx(result.before)
+    # tvae-eval's draws are not the fit's (each stream its own): nominal with those too
+    assert abs(_coverage(out, val_flights, stream="evaluation") - NOMINAL) < 2 * TOLERANCE
 
 
 def test_both_starts_find_the_same_temperature(tiny_run, val_flights, tmp_path):

@@ -149,6 +149,22 @@ def test_every_flight_gets_its_own_draws_whatever_the_batch(predictor):
     assert trajectory_seeds(4, [0, 5]) != trajectory_seeds(5, [0, 5])
 
 
+def test_trajectory_seeds_never_coincide_across_seeds_indices_or_streams():
+    """Seed and index had been one SeedSequence entropy list: a seed of 2**32 or more split
+    into words, so (2**32, flight 0) drew what (0, flight 1) drew; and a calibration fitted on
+    validation flight i had used the very draws that scored test flight i."""
+    from tvae.streams import STREAMS
+
+    assert trajectory_seeds(2**32, [0]) != trajectory_seeds(0, [1])
+    assert trajectory_seeds(2**64 - 1, [0]) != trajectory_seeds(2**32 - 1, [2**32 - 1])
+    drawn = {s for stream in STREAMS for seed in (0, 1, 2**32, 2**64 - 1)
+             for s in trajectory_seeds(seed, range(50), stream)}
+    assert len(drawn) == len(STREAMS) * 4 * 50
+    assert trajectory_seeds(7, [3, 9]) == trajectory_seeds(7, [3, 9], "evaluation")
+    with pytest.raises(ValueError, match=r"stream must be one of .*got 'eval'"):
+        trajectory_seeds(0, [0], "eval")
+
+
 @pytest.mark.parametrize("camera", ["dropped frames", "faster than the grid"])
 def test_the_horizon_end_and_the_curve_are_counted_in_time(make_cfg, camera):
     """The n given observations need not fill the first n grid steps: with frames dropped

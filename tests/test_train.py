@@ -149,9 +149,9 @@ def test_validation_gives_each_window_its_own_draws_the_same_every_epoch(make_cf
     mask = torch.zeros(2, steps, dtype=torch.bool)
     mask[:, :20] = True
     batch = {"values": values, "mask": mask, "window": torch.arange(2)}  # one window twice
-    err, _ = model.prediction_errors(batch, 10, seed=3)
+    err, _ = model.prediction_errors(batch, 10, "validation", seed=3)
     assert not torch.allclose(err[0, 10:20], err[1, 10:20])
-    again, _ = model.prediction_errors(batch, 10, seed=3)
+    again, _ = model.prediction_errors(batch, 10, "validation", seed=3)
     torch.testing.assert_close(again, err)  # the same draws next epoch
 
 

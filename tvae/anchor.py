@@ -161,8 +161,9 @@ def fit_anchor(config: dict[str, Any], state: dict[str, Any], train_flights: Fli
         m_tvae, m_phys, truth = ([] for _ in range(3))
         try:
             for (_, f_tvae, y, _), (_, f_phys, _, _) in zip(
-                    metrics.forecast_usable(tvae, queries, n, n_samples, seed),
-                    metrics.forecast_usable(physics, queries, n, n_samples, seed), strict=True):
+                    metrics.forecast_usable(tvae, queries, n, n_samples, seed, stream="anchor"),
+                    metrics.forecast_usable(physics, queries, n, n_samples, seed,
+                                            stream="anchor"), strict=True):
                 m_tvae.append(f_tvae.mean)
                 m_phys.append(f_phys.mean)
                 truth.append(y)

@@ -134,7 +134,8 @@ class _Coverage:
         if tau not in self.seen:
             p = self.predictor(tau)
             scores = metrics.concat([
-                metrics.forecast_flights(p, self.flights, n, self.n_samples, s)
+                metrics.forecast_flights(p, self.flights, n, self.n_samples, s,
+                                         stream="calibration")
                 for n in self.given for s in self.seeds])
             self.n_points = len(scores.error) // self.repeats
             self.seen[tau] = metrics.coverage(scores)["axis_1sigma"]

@@ -92,18 +92,19 @@ def usable_flights(flights: Sequence[tuple[np.ndarray, np.ndarray]], horizon: fl
 
 def forecast_usable(
     predictor: Predictor, queries: dict[int, tuple[np.ndarray, np.ndarray]], n_given: int,
-    n_samples: int, seed: int = 0, batch_size: int = 64,
+    n_samples: int, seed: int = 0, batch_size: int = 64, stream: str = "evaluation",
 ) -> Iterator[tuple[int, Forecast, np.ndarray, float]]:
     """(index, forecast, observed future, time of the last given observation) of each flight
     of `usable_flights`, given its first `n_given` observations, predicted `batch_size`
-    flights at a time, each from its own draws (`tvae.streams.trajectory_seeds`)."""
+    flights at a time, each from its own draws (`tvae.streams.trajectory_seeds`, of `stream`:
+    what they are for)."""
     order = list(queries)
     for start in range(0, len(order), batch_size):
         chunk = order[start:start + batch_size]
         forecasts = predictor.predict_batch(
             [queries[i][0][:n_given] for i in chunk], [queries[i][1][:n_given] for i in chunk],
             [queries[i][0][n_given:] for i in chunk], n_samples=n_samples,
-            seed=trajectory_seeds(seed, chunk), t_start=[queries[i][0][0] for i in chunk])
+            seed=trajectory_seeds(seed, chunk, stream), t_start=[queries[i][0][0] for i in chunk])
         for i, forecast in zip(chunk, forecasts, strict=True):
             yield i, forecast, queries[i][1][n_given:], float(queries[i][0][n_given - 1])
 
@@ -117,6 +118,7 @@ def forecast_flights(
     batch_size: int = 64,
     missing_rate: float = 0.0,
     outlier_rate: float = 0.0,
+    stream: str = "evaluation",
 ) -> FutureScores:
     """Predict every flight's observed future within the horizon from its first `n_given`
     observations (flights too short for that are skipped) and score it.
@@ -130,7 +132,8 @@ def forecast_flights(
         corrupted = _corrupt(list(queries.values()), n_given, missing_rate, outlier_rate, seed)
         queries = dict(zip(queries, corrupted, strict=True))
     return concat([score_forecast(f, truth, last, predictor.dt) for _, f, truth, last in
-                   forecast_usable(predictor, queries, n_given, n_samples, seed, batch_size)])
+                   forecast_usable(predictor, queries, n_given, n_samples, seed, batch_size,
+                                   stream)])
 
 
 def usable_lengths(flights: Sequence[tuple[np.ndarray, np.ndarray]], horizon: float) -> list[int]:

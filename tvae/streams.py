@@ -80,12 +80,21 @@ def batch_normal(shape: tuple[int, ...], generator: Seeded | None, device: torch
                       for g in generator], dim=1)
 
 
-def trajectory_seeds(seed: int, indices: Sequence[int]) -> list[int]:
-    """A seed per trajectory from a run's seed and the trajectory's index, for draws of its
-    own (`Predictor.predict_batch` with one seed each). With one seed for a batch every
-    trajectory of it had the same draws, so their Monte-Carlo errors did not average out over
-    flights, and a bootstrap over flights left them out: evaluation's headline numbers moved
-    by a third to a half of their interval's half-width with the seed. The same index and
-    seed give the same draws whatever the batch."""
-    return [int(np.random.SeedSequence([seed, i]).generate_state(1, np.uint64)[0])
-            for i in indices]
+# what the draws are for: fitting a calibration or an anchor, validating and scoring never
+# share draws, whatever seeds the user gives each
+STREAMS = ("evaluation", "validation", "test", "calibration", "anchor")
+
+
+def trajectory_seeds(seed: int, indices: Sequence[int], stream: str = "evaluation") -> list[int]:
+    """A seed per trajectory from a run's seed, the trajectory's index and what the draws are
+    for (`STREAMS`), for draws of its own (`Predictor.predict_batch` with one seed each). With
+    one seed for a batch every trajectory of it had the same draws, so their Monte-Carlo
+    errors did not average out over flights, and a bootstrap over flights left them out:
+    evaluation's headline numbers moved by a third to a half of their interval's half-width
+    with the seed. The same index, seed and stream give the same draws whatever the batch;
+    the index and stream are SeedSequence's spawn key, which no seed below 2**128 can mimic."""
+    if stream not in STREAMS:
+        raise ValueError(f"stream must be one of {STREAMS}, got {stream!r}")
+    key = STREAMS.index(stream)
+    return [int(np.random.SeedSequence(seed, spawn_key=(key, int(i)))
+                .generate_state(1, np.uint64)[0]) for i in indices]

@@ -131,7 +131,7 @@ class ForecastModule(L.LightningModule):
         for name, value in self.forecaster.loss_terms(batch).items():
             self._means.add(f"val/{name}", value.float() * size, size)
         given = self.hparams.val_given
-        err, future = self.prediction_errors(batch, given)
+        err, future = self.prediction_errors(batch, given, "validation")
         self._add_mean("val/err_mean", err, future)
         for h in VAL_HORIZONS:
             step = given + h - 1
@@ -152,14 +152,14 @@ class ForecastModule(L.LightningModule):
     def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         for n in TEST_GIVEN:
             if n < batch["mask"].shape[1]:
-                err, future = self.prediction_errors(batch, n)
+                err, future = self.prediction_errors(batch, n, "test")
                 self._add_mean(f"test/err_given{n}", err, future)
 
     def on_test_epoch_end(self) -> None:
         self._log_means()
 
     def prediction_errors(
-        self, batch: dict[str, torch.Tensor], n_given: int, seed: int = 0,
+        self, batch: dict[str, torch.Tensor], n_given: int, stream: str, seed: int = 0,
         n_samples: int = VAL_SAMPLES,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Euclidean error of the predicted mean (B, T) given the first `n_given` steps, and the
@@ -171,7 +171,7 @@ class ForecastModule(L.LightningModule):
         # the same every epoch (common random numbers, for the best checkpoint) and whatever
         # the batches and processes (seeds from the batch had made windows share draws)
         gens = [torch.Generator(device=values.device).manual_seed(s)
-                for s in trajectory_seeds(seed, batch["window"].tolist())]
+                for s in trajectory_seeds(seed, batch["window"].tolist(), stream)]
         mean = self.forecaster.sample(values, given, n_samples, gens).mean(0)  # (B, T, D)
         err = torch.linalg.vector_norm(mean - values, dim=-1)
         return err, mask & (steps >= n_given)
