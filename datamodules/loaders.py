@@ -31,7 +31,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.lib.npyio import NpzFile
 
 from datamodules.flights import Flight
 
@@ -363,10 +362,9 @@ def _read_legacy_npz(
 
 
 def _legacy_arrays(path: Path, allow_pickle: bool) -> tuple[list[Any], list[Any]]:
-    data = np.load(path, allow_pickle=allow_pickle)
-    if not isinstance(data, NpzFile):
-        raise ValueError(f"it holds a {type(data).__name__}, not an npz archive")
-    with data:
+    if not zipfile.is_zipfile(path):  # (a pickle or .npy file: never unpickled)
+        raise ValueError("it is not an npz archive (a zip of .npy arrays)")
+    with np.load(path, allow_pickle=allow_pickle) as data:  # (an NpzFile: a zip)
         if "Times" not in data or "X" not in data:
             raise ValueError(f"it needs arrays 'Times' and 'X', has {list(data)}")
         return list(data["Times"]), list(data["X"])

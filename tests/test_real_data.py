@@ -98,6 +98,35 @@ def test_an_npz_that_needs_no_pickle_is_not_asked_for_it(tmp_path):
     assert ids == ["0", "1"] and loaded[1].positions.shape == (12, 3)
 
 
+class _Touches:
+    """Unpickled, it creates the file `marker`: whether a load ran pickle shows."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return Path.touch, (self.marker,)
+
+
+def test_a_pickle_or_npy_file_named_npz_is_refused_without_running_pickle(tmp_path):
+    """Any file that numpy reads only with pickle had been called the legacy npz layout, and
+    with data.allow_pickle=true unpickled (code run) before being refused."""
+    import pickle
+
+    marker = tmp_path / "ran"
+    pickled = tmp_path / "pickled.npz"
+    pickled.write_bytes(pickle.dumps({"Times": _Touches(marker)}))
+    npy = tmp_path / "array.npz"
+    with npy.open("wb") as f:
+        np.save(f, np.array([_Touches(marker)], dtype=object), allow_pickle=True)
+    for path in (pickled, npy):
+        for allow in (False, True):
+            with pytest.raises(ValueError, match=rf"{path.name} is not a readable legacy npz "
+                                                 r"file: it is not an npz archive"):
+                load_flights(path, allow_pickle=allow)
+    assert not marker.exists()
+
+
 def test_custom_columns_and_dimensions(tmp_path):
     body = "".join(f"f1,{i * 0.01},{i},{-i}\n" for i in range(11))
     flights, _, _ = load_flights(_csv(tmp_path, body, header="id,time,u,v\n"), id_column="id",
