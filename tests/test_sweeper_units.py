@@ -278,6 +278,19 @@ def test_the_summary_command_names_a_storage_it_cannot_read_and_creates_none(
     assert not (tmp_path / "none.db").exists()
 
 
+def test_the_summary_command_writes_nothing_into_an_empty_database(tmp_path, capsys):
+    """Optuna creates its schema on opening a storage: an empty file had been given 13 tables
+    by a command that only reads."""
+    empty = tmp_path / "empty.db"
+    empty.touch()
+    sweeps_main(["--storage", f"sqlite:///{empty}"])
+    assert f"no studies in sqlite:///{empty}" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        sweeps_main(["tvae_sizes", "--storage", f"sqlite:///{empty}"])
+    assert "no study 'tvae_sizes' in" in capsys.readouterr().err
+    assert empty.stat().st_size == 0
+
+
 def test_the_prediction_cost_is_a_deterministic_count_growing_with_the_samples(tiny_run):
     ckpt = str(tiny_run["ckpt"])
     flops = prediction_flops(ckpt)

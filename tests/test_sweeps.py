@@ -433,6 +433,18 @@ def postgres_url() -> Iterator[str]:
         yield url
 
 
+def test_the_summary_command_creates_no_schema_on_a_server(postgres_url, capsys):
+    import sqlalchemy
+
+    from tvae.sweeps import main as sweeps_main
+
+    sweeps_main(["--storage", postgres_url])
+    assert f"no studies in {postgres_url}" in capsys.readouterr().out
+    engine = sqlalchemy.create_engine(postgres_url)
+    assert sqlalchemy.inspect(engine).get_table_names() == []
+    engine.dispose()
+
+
 def test_two_workers_share_one_postgresql_study(tmp_path, monkeypatch, postgres_url, mlflow_uri):
     """Worker A runs its trials in two slots (processes), worker B in its own process; the
     trials they take from the queue end once each, and B's complete trials let A prune. A finds

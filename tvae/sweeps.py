@@ -173,6 +173,18 @@ def check_storage(storage: str, shared: bool, whole: bool = True) -> None:
                          f"{', ...' if len(tables) > 6 else ''}); give another file")
 
 
+def has_study_tables(storage: str) -> bool:
+    """Whether the database holds Optuna's tables, looked up without Optuna, which creates
+    them on opening (a summary of an empty file or server must not write into it)."""
+    import sqlalchemy
+
+    engine = sqlalchemy.create_engine(storage)
+    try:
+        return set(sqlalchemy.inspect(engine).get_table_names()) >= OPTUNA_TABLES
+    finally:
+        engine.dispose()
+
+
 def storage_failure(storage: str, exc: BaseException) -> SweepError:
     """A storage operation that failed (a full disk, a read-only file, a server gone), named
     with the database's own reason: Optuna's message for any failed commit guesses "invalid
@@ -355,7 +367,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"no study database at {database} (storage {storage!r})")  # (reading
     try:  # must not create one; nor take a lock: an existing study's schema exists)
         check_storage(storage, shared=False)
-        names = optuna.get_all_study_names(storage)
+        names = optuna.get_all_study_names(storage) if has_study_tables(storage) else []
     except SweepError as exc:
         parser.error(str(exc))
     except storage_errors() as exc:
