@@ -217,7 +217,8 @@ def test_bad_config_values_fail_early_with_the_name(make_cfg):
             train(make_cfg(*TINY, bad))
     with pytest.raises(ValueError, match="data.seed must be >= 0, got -1"):
         train(make_cfg(*TINY, "data.seed=-1"))
-    for bad in ("5", "-1", "'5 minutes'", "{minute:1}", "{minutes:-1}"):  # (a number had
+    for bad in ("5", "-1", "'5 minutes'", "{minute:1}", "{minutes:-1}", "{minutes:inf}",
+                "{minutes:nan}", "{days:1e10}"):  # (a number had; too large: OverflowError)
         with pytest.raises(ValueError, match=r'trainer.max_time must be "DD:HH:MM:SS"'):  # failed
             train(make_cfg(*TINY, f"trainer.max_time={bad}"))  # in Lightning: no total_seconds)
 

@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import re
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -211,9 +212,12 @@ def max_time(cfg: DictConfig) -> str | timedelta | None:
     if isinstance(value, str) and re.fullmatch(r"\d+:\d\d:\d\d:\d\d", value.strip()):
         return value
     if isinstance(value, Mapping) and value and set(value) <= set(TIME_UNITS) and all(
-            not isinstance(v, bool) and isinstance(v, int | float) and v >= 0
+            not isinstance(v, bool) and isinstance(v, int | float) and 0 <= v < math.inf
             for v in value.values()):
-        return timedelta(**{str(k): v for k, v in value.items()})
+        try:
+            return timedelta(**{str(k): v for k, v in value.items()})
+        except OverflowError:  # (beyond a timedelta's 999999999 days)
+            pass
     raise ValueError(f"trainer.max_time must be \"DD:HH:MM:SS\" (e.g. \"00:00:14:00\"), a "
                      f"mapping of {', '.join(TIME_UNITS)} to numbers >= 0 (e.g. "
                      f"{{minutes: 14}}) or null for no limit, got {value!r}")
