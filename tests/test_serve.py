@@ -73,6 +73,7 @@ def test_round_trip_matches_the_predictor(server, query, tiny_run, encoding):
     ({"times": [0.0]}, r"missing field\(s\) \['obs', 'pred_times'\]"),
     # found by a new user: raw parser text, an empty unknown list, a repeat and 1.0 passed
     (b"not json", r"^the request is not valid JSON: Expecting value"),
+    (b'\xc3(', r"^the request is not valid JSON: .*codec can't decode byte 0xc3"),  # not UTF-8
     ({}, r"^missing field\(s\) \['obs', 'pred_times', 'times'\]; a request has"),
     (b'{"times": [0.0], "times": [1.0], "obs": [[0, 0, 0]], "pred_times": [0.1]}',
      r"repeats the field\(s\) \['times'\]"),

@@ -51,7 +51,7 @@ def _request_object(frame: bytes) -> dict[str, Any]:
 
     try:
         msg = json.loads(frame, object_pairs_hook=pairs)
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:  # (not UTF-8 text at all)
         raise ValueError(f"the request is not valid JSON: {exc}") from None
     if not isinstance(msg, dict):
         raise ValueError("a request must be a JSON object")
