@@ -241,6 +241,18 @@ def test_bad_scoring_settings_are_refused_before_any_model_runs(make_cfg, tmp_pa
         evaluate(cfg)  # (before the checkpoint is looked for)
 
 
+def test_scoring_needs_a_seed(make_cfg, tmp_path):
+    """seed=null had passed the check and failed inside scoring ("unsupported operand")."""
+    cfg = make_cfg("ckpt=/no/such/model.ckpt", *_eval_overrides(tmp_path), "seed=null",
+                   config_name="eval")
+    with pytest.raises(TypeError, match="seed must be an integer, got NoneType"):
+        evaluate(cfg)  # (before the checkpoint is looked for)
+    cfg = make_cfg("ckpt=/no/such/model.ckpt", *_eval_overrides(tmp_path), "seed=-1",
+                   config_name="eval")
+    with pytest.raises(ValueError, match=r"seed must be in \[0, 18446744073709551615\]"):
+        evaluate(cfg)
+
+
 @pytest.mark.parametrize("override", ["given=10", "given=[]"])
 def test_the_curves_given_must_be_a_list(make_cfg, tmp_path, override):
     """given=10 had ended in "'int' object is not iterable" from inside scoring."""

@@ -33,7 +33,7 @@ from tvae.config import (
 from tvae.forecaster import DataSpec, TooFewObservationsError, flight_arrays
 from tvae.heldout import SeenFlightsError, check_unseen, run_split
 from tvae.predictor import Predictor, load_predictor
-from tvae.query import check_count, check_counts, check_seed
+from tvae.query import check_count, check_counts
 from tvae.report import END_STEPS, json_numbers, markdown_table, ratio_table, write_outputs
 from tvae.runs import run_exists
 
@@ -112,7 +112,7 @@ def check_settings(cfg: DictConfig) -> None:
     level = cfg.bootstrap.level
     if isinstance(level, bool) or not isinstance(level, int | float) or not 0 < level < 1:
         raise ValueError(f"bootstrap.level must be a number in (0, 1), got {level!r}")
-    check_seed(cfg.seed)
+    check_count("seed", cfg.seed, minimum=0, maximum=2**64 - 1)  # (scores are reproducible)
 
 
 def score_predictor(predictor: Predictor, flights: list[tuple[np.ndarray, np.ndarray]],
