@@ -38,3 +38,23 @@ def test_each_option_composes_and_builds(make_cfg, override):
 
 def test_every_group_has_options():
     assert all(_options(g) for g in GROUPS), {g: _options(g) for g in GROUPS}
+
+
+@pytest.mark.parametrize("override, where", [
+    ([], "{root}/mlruns/artifacts"),  # beside the default sqlite store, as before
+    (["paths.mlflow_uri=sqlite:///{tmp}/other/runs.db"], "{tmp}/other/artifacts"),
+    (["logger.mlflow.tracking_uri=sqlite:///{tmp}/x%23y/runs.db"], "{tmp}/x#y/artifacts"),
+    (["paths.mlflow_uri=http://mlflow-host:5000"], None),  # the server's artifact store
+    (["logger.mlflow.tracking_uri=https://mlflow-host"], None),
+    (["paths.mlflow_uri={tmp}/filestore"], None),  # a folder store keeps them inside
+    (["paths.mlflow_uri=postgresql://u@db/mlflow"], "{root}/mlruns/artifacts"),
+])
+def test_new_experiments_keep_their_files_with_the_store(make_cfg, tmp_path, override, where):
+    """A local folder had been given to every store: with a tracking server each machine's
+    checkpoints stayed on that machine, out of the others' (and the server's) reach."""
+    from tvae.config import artifact_location
+
+    cfg = make_cfg(*(o.format(tmp=tmp_path) for o in override))
+    expected = where and where.format(root=tmp_path, tmp=tmp_path)
+    assert cfg.logger.mlflow.artifact_location == expected
+    assert artifact_location(cfg.logger.mlflow.tracking_uri, str(tmp_path)) == expected

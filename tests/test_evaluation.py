@@ -459,7 +459,7 @@ def test_results_of_a_deleted_run_go_to_a_new_run(tmp_path, caplog, monkeypatch)
     monkeypatch.chdir(elsewhere)
     with caplog.at_level("WARNING", logger="tvae.eval"):
         _log_to_mlflow(uri, "eval", deleted, {"eval/error_mean": 0.5}, [table], "eval-tvae",
-                       str(tmp_path / "artifacts"))
+                       str(tmp_path / "root"))  # (a sqlite store's files go beside it)
     assert f"{deleted} is not in" in caplog.text
     (run,) = client.search_runs([client.get_experiment_by_name("eval").experiment_id])
     assert run.data.metrics == {"eval/error_mean": 0.5}

@@ -2,7 +2,8 @@
 the constants the entry points and the sweeper share (tvae-train's config name, exit status).
 
 Entry points (`tvae-train`, `tvae-eval`, `tvae-compare`, sweeps, tests) import this module;
-importing it registers the `${tvae_root:}` and `${tvae_data:}` resolvers the configs use.
+importing it registers the `${tvae_root:}`, `${tvae_data:}` and `${tvae_artifacts:...}` resolvers
+the configs use.
 It works the same from a checkout (editable install) and from an installed wheel.
 """
 
@@ -52,7 +53,28 @@ def data_dir() -> str:
     return str(_PACKAGE.parent / "datamodules" / "data")
 
 
-for _name, _fn in (("tvae_root", repo_root), ("tvae_data", data_dir)):
+SERVED_STORES = ("http", "https", "databricks")  # MLflow tracking servers: they place files
+
+
+def artifact_location(tracking_uri: str, root_dir: str) -> str | None:
+    """Where a new experiment of the MLflow store `tracking_uri` keeps its runs' files: beside
+    a sqlite store's file (the default store's: mlruns/artifacts); None, the store's own
+    place, for a tracking server (a local folder would leave each machine's files on that
+    machine) or a folder store; else root_dir/mlruns/artifacts (MLflow's default for a
+    database store is a folder relative to the working directory)."""
+    from tvae.locks import sqlite_file
+
+    scheme = tracking_uri.partition(":")[0].lower() if "://" in tracking_uri else ""
+    database = sqlite_file(tracking_uri)
+    if database and database != ":memory:":
+        return str(Path(database).resolve().parent / "artifacts")
+    if scheme in SERVED_STORES or scheme in ("", "file"):
+        return None
+    return str(Path(root_dir) / "mlruns" / "artifacts")
+
+
+for _name, _fn in (("tvae_root", repo_root), ("tvae_data", data_dir),
+                   ("tvae_artifacts", artifact_location)):
     if not OmegaConf.has_resolver(_name):
         OmegaConf.register_new_resolver(_name, _fn)
 

@@ -26,6 +26,7 @@ from tvae.checkpoint import read_checkpoint
 from tvae.config import (
     CONFIG_DIR,
     ConfigValueError,
+    artifact_location,
     input_errors,
     instantiate,
     silence_benign_warnings,
@@ -265,10 +266,10 @@ def _scalar_metrics(result: dict[str, Any]) -> dict[str, float]:
 
 def _log_to_mlflow(tracking_uri: str, experiment: str, run_id: str | None,
                    values: dict[str, float], files: list[Path], name: str,
-                   artifacts: str) -> None:
+                   root_dir: str) -> None:
     """`values` and `files` into the model's run, or a new run of `experiment` (created with
-    its files under `artifacts`, as training's are: MLflow's default is a folder relative to
-    the working directory, outside the store)."""
+    its files where training's go, `tvae.config.artifact_location`: MLflow's default is a
+    folder relative to the working directory, outside a sqlite store)."""
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=tracking_uri)
@@ -279,7 +280,7 @@ def _log_to_mlflow(tracking_uri: str, experiment: str, run_id: str | None,
     if run_id is None:
         exp = client.get_experiment_by_name(experiment)
         exp_id = exp.experiment_id if exp else client.create_experiment(
-            experiment, artifact_location=artifacts)
+            experiment, artifact_location=artifact_location(tracking_uri, root_dir))
         run_id = client.create_run(exp_id, run_name=name).info.run_id
         client.set_terminated(run_id, "FINISHED")
     for k, v in values.items():
@@ -305,7 +306,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     files = write_outputs({predictor.kind: result}, Path(cfg.output_dir))
     if cfg.log_to_mlflow:
         _log_to_mlflow(cfg.tracking_uri, cfg.task_name, run_id, _scalar_metrics(result), files,
-                       f"eval-{predictor.kind}", cfg.paths.mlflow_artifacts)
+                       f"eval-{predictor.kind}", cfg.paths.root_dir)
     log.info("\n%s", markdown_table({predictor.kind: result}))
     return result
 
@@ -360,7 +361,7 @@ def compare(cfg: DictConfig) -> dict[str, dict]:
         log.info("\n%s", files[-1].read_text())
     if cfg.log_to_mlflow:
         _log_to_mlflow(cfg.tracking_uri, cfg.task_name, None, {}, files,
-                       "compare-" + "-".join(results), cfg.paths.mlflow_artifacts)
+                       "compare-" + "-".join(results), cfg.paths.root_dir)
     log.info("\n%s", markdown_table(results))
     return results
 
@@ -438,7 +439,7 @@ def cross_validate(cfg: DictConfig) -> dict[str, Any]:
     files = write_outputs({name: result}, out)
     if settings.log_to_mlflow:
         _log_to_mlflow(cfg.paths.mlflow_uri, cfg.task_name, None, _scalar_metrics(result),
-                       files, f"cv{settings.folds}-{name}", cfg.paths.mlflow_artifacts)
+                       files, f"cv{settings.folds}-{name}", cfg.paths.root_dir)
     log.info("\n%s", markdown_table({name: result}))
     return result
 

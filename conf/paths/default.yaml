@@ -3,7 +3,5 @@ root_dir: ${tvae_root:}
 output_dir: ${hydra:runtime.output_dir}
 # the MLflow tracking store of training and evaluation (any MLflow tracking URI works)
 mlflow_uri: sqlite:///${paths.root_dir}/mlruns/mlflow.db
-# where the experiments that training and evaluation create keep their runs' files
-mlflow_artifacts: ${paths.root_dir}/mlruns/artifacts
 # the Optuna storage of the named sweeps (any Optuna storage URL; PostgreSQL for many machines)
 optuna_storage: sqlite:///${paths.root_dir}/sweeps/optuna.db
