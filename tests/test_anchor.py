@@ -228,6 +228,24 @@ def test_tvae_calibrate_anchors_first_when_asked(tiny_run, make_cfg, tmp_path, c
     assert tvae.load_predictor(out).forecaster.anchor is not None
 
 
+def test_tvae_calibrate_writes_nothing_when_the_fit_of_tau_fails(tiny_run, make_cfg, tmp_path,
+                                                                monkeypatch):
+    """The anchored checkpoint had been written to `out` before τ was fitted: a failed fit
+    left a *.calibrated.ckpt that held no calibration, and said nothing of it."""
+    import tvae.calibration as calibration
+
+    def no_tau(*args, **kwargs):
+        raise calibration.CalibrationError("no latent temperature reaches the nominal coverage")
+
+    monkeypatch.setattr(calibration, "fit_temperature", no_tau)
+    out = tmp_path / "post_hoc.ckpt"
+    cfg = make_cfg(f"ckpt={tiny_run['ckpt']}", f"out={out}", "anchor.enabled=true",
+                   "anchor.given=[10,30]", "data.n_train=40", "data.n_test=8",
+                   config_name="calibrate")
+    with pytest.raises(calibration.CalibrationError, match="no latent temperature"):
+        calibration.calibrate(cfg)
+    assert list(tmp_path.iterdir()) == []
+
 
 def test_the_fits_draw_their_own_streams_not_the_evaluations(tiny_run, monkeypatch):
     """The anchor's blend and the calibration, fitted on validation flight i, had used the

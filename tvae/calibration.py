@@ -214,11 +214,14 @@ def set_temperature(config: dict[str, Any], state: dict[str, Any], flights: Flig
 def calibrate_checkpoint(ckpt_path: str | Path, out: str | Path | None, flights: Flights,
                          given: Sequence[int] = (10, 30, 50), n_samples: int = 30,
                          seed: int = 0, repeats: int = 8,
-                         temperature: float | None = None) -> Calibration:
-    """Fit τ on `flights` for the TVAE checkpoint at `ckpt_path` (or take `temperature` as it
-    is) and write the checkpoint with it to `out` (atomically; None: write nothing)."""
+                         temperature: float | None = None,
+                         fields: dict[str, Any] | None = None) -> Calibration:
+    """Fit τ on `flights` for the TVAE checkpoint at `ckpt_path` with its config `fields`
+    replaced (a fitted anchor's) (or take `temperature` as it is) and write the checkpoint
+    with both to `out` (atomically; None: write nothing)."""
     ckpt = read_checkpoint(ckpt_path)
     config, state = tvae_parts(ckpt, str(ckpt_path))
+    config.update(fields or {})
     if temperature is None:
         result = fit_temperature(config, state, flights, given, n_samples, seed, repeats)
     else:
@@ -280,18 +283,19 @@ def calibrate(cfg: DictConfig) -> Calibration:
     saved = read_checkpoint(ckpt)
     config, _ = tvae_parts(saved, str(ckpt))  # before any data is read
     flights = _flights(cfg, config, ckpt, saved.get("mlflow_run_id"))
-    if cfg.anchor.enabled:
+    anchor: dict[str, Any] = {}
+    if cfg.anchor.enabled:  # (written with τ at the end: a failed fit of τ writes nothing)
         from tvae.anchor import anchor_checkpoint
 
-        anchored = anchor_checkpoint(ckpt, out, flights["train"], flights["val"],
+        anchored = anchor_checkpoint(ckpt, None, flights["train"], flights["val"],
                                      knots, int(cfg.anchor.n_samples),
                                      int(cfg.anchor.seed))
         print(anchored.describe())
-        ckpt = out
+        anchor = anchored.fields
     settings = cfg.calibration
     result = calibrate_checkpoint(ckpt, out, flights["val"], given,
                                   int(settings.n_samples), int(settings.seed),
-                                  int(settings.repeats), cfg.get("temperature"))
+                                  int(settings.repeats), cfg.get("temperature"), anchor)
     print(result.describe())
     print(f"written: {out}")
     return result
