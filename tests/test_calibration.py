@@ -130,6 +130,26 @@ def test_cli_sets_a_temperature_by_hand(tiny_run, make_cfg, tmp_path):
     assert result.before > result.after == pytest.approx(_coverage(out, _val_flights(cfg)))
 
 
+@pytest.mark.parametrize("arguments, message", [
+    ([], "give the checkpoint to calibrate: ckpt=<checkpoint path>"),
+    (["ckpt=/no/such.ckpt"], "/no/such.ckpt"),
+    (["ckpt={ckpt}", "data.rate_hz=100"], "is not the model's"),
+])
+def test_cli_input_errors_are_their_message_not_a_traceback(tiny_run, tmp_path, arguments,
+                                                            message):
+    """tvae-calibrate had printed up to 7 frames of traceback for them (tvae-eval one line)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "tvae.calibration", f"paths.root_dir={tmp_path}",
+                          *(a.format(ckpt=tiny_run["ckpt"]) for a in arguments)],
+                         capture_output=True, text=True, cwd=tmp_path)
+    assert out.returncode == 1
+    assert message in out.stderr, out.stderr[-3000:]
+    assert "Traceback" not in out.stderr and 'File "' not in out.stderr
+    assert not list(tmp_path.rglob("*.ckpt"))
+
+
 def test_cli_refuses_data_on_another_grid(tiny_run, make_cfg, tmp_path):
     cfg = make_cfg(f"ckpt={tiny_run['ckpt']}", f"out={tmp_path / 'x.ckpt'}", "data=real",
                    config_name="calibrate")

@@ -36,7 +36,7 @@ from tvae import metrics
 from tvae.anchor import AnchorError
 from tvae.checkpoint import FORMAT_KEY, read_checkpoint
 from tvae.checkpointing import save_atomically
-from tvae.config import CONFIG_DIR, instantiate, silence_benign_warnings
+from tvae.config import CONFIG_DIR, input_errors, instantiate, silence_benign_warnings
 from tvae.forecaster import flight_arrays
 from tvae.heldout import SeenFlightsError, check_unseen, run_split
 from tvae.nets.tvae import TVAEConfig
@@ -264,11 +264,9 @@ def _counts(name: str, value: Any) -> list[int]:
         raise CalibrationError(str(exc)) from None
 
 
-def calibrate(cfg: DictConfig) -> Calibration:
-    """`tvae-calibrate`: fit τ for cfg.ckpt on cfg.data's validation flights (or take
-    cfg.temperature) and write the checkpoint with it to cfg.out (default: <ckpt
-    stem>.calibrated.ckpt beside it); with anchor.enabled, fit the physics anchor first
-    (`tvae.anchor`: the ball model on the training flights), as training does."""
+def _inputs(cfg: DictConfig) -> tuple[Path, Path, list[int], list[int], dict[str, Flights]]:
+    """`tvae-calibrate`'s checkpoint, output path, numbers of given observations (τ's, the
+    anchor's) and flights, each checked before anything is fitted."""
     if not cfg.get("ckpt"):
         raise ValueError("give the checkpoint to calibrate: ckpt=<checkpoint path>")
     ckpt = Path(cfg.ckpt)
@@ -282,7 +280,16 @@ def calibrate(cfg: DictConfig) -> Calibration:
     knots = _counts("anchor.given", cfg.anchor.given) if cfg.anchor.enabled else []
     saved = read_checkpoint(ckpt)
     config, _ = tvae_parts(saved, str(ckpt))  # before any data is read
-    flights = _flights(cfg, config, ckpt, saved.get("mlflow_run_id"))
+    return ckpt, out, given, knots, _flights(cfg, config, ckpt, saved.get("mlflow_run_id"))
+
+
+def calibrate(cfg: DictConfig) -> Calibration:
+    """`tvae-calibrate`: fit τ for cfg.ckpt on cfg.data's validation flights (or take
+    cfg.temperature) and write the checkpoint with it to cfg.out (default: <ckpt
+    stem>.calibrated.ckpt beside it); with anchor.enabled, fit the physics anchor first
+    (`tvae.anchor`: the ball model on the training flights), as training does."""
+    with input_errors():  # (a bad setting, checkpoint or data file: its message)
+        ckpt, out, given, knots, flights = _inputs(cfg)
     anchor: dict[str, Any] = {}
     if cfg.anchor.enabled:  # (written with τ at the end: a failed fit of τ writes nothing)
         from tvae.anchor import anchor_checkpoint
