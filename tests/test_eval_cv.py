@@ -77,12 +77,42 @@ def test_saved_results_compare_with_paired_ratios(cv_run, tmp_path):
     (tmp_path / "other.json").write_text(json.dumps(other))
     with open_dict(cfg):
         cfg.results.a = str(tmp_path / "other.json")
-    with pytest.raises(ValueError, match="same test flights"):
-        compare(cfg)
+    (Path(cfg.output_dir) / "ratios.md").unlink()
+    with pytest.raises(ValueError, match="same test flights; a's and b's differ in 2 flight ids"):
+        compare(cfg)  # (from the saved files, before anything is written: it had been after)
+    assert not (Path(cfg.output_dir) / "ratios.md").exists()
     with open_dict(cfg):
         cfg.reference = "c"
     with pytest.raises(ValueError, match="reference='c'"):
         compare(cfg)
+
+
+def test_one_name_one_row(cv_run, tmp_path):
+    """A model and saved results of the same name had left one row, the other gone unsaid."""
+    saved = cv_run["out"] / "results.json"
+    cfg = compose_config(tmp_path, [f"+results.a={saved}", "+models.a=/no/such.ckpt",
+                                    "log_to_mlflow=false"], "compare")
+    with pytest.raises(ValueError, match=r"\['a'\] named both by the models to score and by "
+                                         r"\+results: one table row a name"):
+        compare(cfg)
+
+
+@pytest.mark.parametrize("override, error, match", [
+    ("eval.folds=1", ValueError, "eval.folds must be >= 2, got 1"),
+    ("eval.folds=2.5", TypeError, "eval.folds must be an integer, got float"),  # had run 2
+    ("eval.folds=abc", TypeError, "eval.folds must be an integer, got str"),
+    ("eval.given=[10,500]", ValueError, "given=500 must be smaller than the model's horizon"),
+])
+def test_cross_validation_settings_are_checked_before_the_first_fold(tmp_path, override, error,
+                                                                     match):
+    """Each had ended in a traceback, the horizon's after a whole fold had trained."""
+    from hydra.errors import CompactHydraException
+
+    cfg = compose_config(tmp_path, [*CV, override], "cv")
+    with pytest.raises(error, match=match) as caught:
+        cross_validate(cfg)
+    assert isinstance(caught.value, CompactHydraException)  # (its message, no traceback)
+    assert not list(Path(cfg.paths.output_dir).glob("fold*"))
 
 
 def test_cross_validation_needs_recorded_flights(tmp_path):

@@ -241,6 +241,33 @@ def test_bad_scoring_settings_are_refused_before_any_model_runs(make_cfg, tmp_pa
         evaluate(cfg)  # (before the checkpoint is looked for)
 
 
+def test_bootstrap_must_be_a_mapping(make_cfg, tmp_path):
+    """bootstrap=5 had ended in "'int' object has no attribute 'resamples'"."""
+    cfg = make_cfg("ckpt=/no/such/model.ckpt", *_eval_overrides(tmp_path), "bootstrap=5",
+                   config_name="eval")
+    with pytest.raises(TypeError, match="bootstrap must be a mapping of resamples and level"):
+        evaluate(cfg)
+
+
+@pytest.mark.parametrize("override, match", [
+    ("n_given=300", "n_given=300 must be smaller than the model's horizon of"),
+    ("given=[10,300]", "given=300 must be smaller than the model's horizon of"),
+    ("output_dir=/proc/no/such", "output_dir=/proc/no/such cannot be made"),
+])
+def test_what_the_model_and_folder_allow_is_checked_before_scoring(tiny_run, make_cfg, tmp_path,
+                                                                   override, match):
+    """Each had been found while scoring (after the data was read, or everything scored),
+    with a traceback."""
+    from hydra.errors import CompactHydraException
+
+    cfg = make_cfg(f"ckpt={tiny_run['ckpt']}", *_eval_overrides(tmp_path), override,
+                   "log_to_mlflow=false", config_name="eval")
+    with pytest.raises(ValueError, match=match) as caught:
+        evaluate(cfg)
+    assert isinstance(caught.value, CompactHydraException)
+    assert not list(tmp_path.rglob("results.json"))
+
+
 def test_scoring_needs_a_seed(make_cfg, tmp_path):
     """seed=null had passed the check and failed inside scoring ("unsupported operand")."""
     cfg = make_cfg("ckpt=/no/such/model.ckpt", *_eval_overrides(tmp_path), "seed=null",
@@ -316,7 +343,7 @@ def test_saved_results_on_other_simulated_flights_are_not_paired(tiny_run, make_
                         "log_to_mlflow=false", config_name="compare")
 
     compare(paired(saved[0], saved[0]))
-    with pytest.raises(ValueError, match="same test flights; these differ in 12 flight ids$"):
+    with pytest.raises(ValueError, match="same test flights; a's and b's differ in 12 flight ids$"):
         compare(paired(saved[7], saved[0]))
     old = json.loads(saved[0].read_text())  # as written before flights had content ids
     old["tvae"]["flights"]["ids"] = [str(i) for i in range(6)]

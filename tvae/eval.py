@@ -13,6 +13,8 @@ import copy
 import hashlib
 import json
 import logging
+import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,7 +37,14 @@ from tvae.forecaster import DataSpec, TooFewObservationsError, flight_arrays
 from tvae.heldout import SeenFlightsError, check_unseen, run_split
 from tvae.predictor import Predictor, load_predictor
 from tvae.query import check_count, check_counts
-from tvae.report import END_STEPS, json_numbers, markdown_table, ratio_table, write_outputs
+from tvae.report import (
+    END_STEPS,
+    check_same_flights,
+    json_numbers,
+    markdown_table,
+    ratio_table,
+    write_outputs,
+)
 from tvae.runs import run_exists
 
 log = logging.getLogger(__name__)
@@ -101,6 +110,32 @@ class FlightEvaluation:
             {k: float(np.median([p.latency_ms[k] for p in parts])) for k in parts[0].latency_ms})
 
 
+def curve_given(cfg: DictConfig, n_steps: int) -> tuple[int, list[int]]:
+    """cfg.n_given and the numbers of given observations of the error-vs-given curve
+    (cfg.given, default 5, 10, 15, ...), each checked against the model's horizon."""
+    n_given = int(cfg.n_given)
+    given = check_counts("given", cfg.given) if cfg.get("given") is not None else \
+        list(range(5, n_steps, 5))
+    for name, n in [("n_given", n_given), *(("given", n) for n in given)]:
+        if n >= n_steps:
+            raise ValueError(f"{name}={n} must be smaller than the model's horizon of "
+                             f"{n_steps} steps")
+    return n_given, given
+
+
+def output_folder(path: str) -> Path:
+    """The folder a command writes its tables and figures to, made (and checked writable)
+    before anything is scored."""
+    folder = Path(path)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"output_dir={path} cannot be made: {exc}") from None
+    if not os.access(folder, os.W_OK):
+        raise ValueError(f"output_dir={path} cannot be written to")
+    return folder
+
+
 def check_settings(cfg: DictConfig) -> None:
     """The scoring settings, checked before any data is read or model run (a bad one would
     fail deep inside scoring, or silently score something else: a negative n slices)."""
@@ -109,6 +144,9 @@ def check_settings(cfg: DictConfig) -> None:
         check_counts("given", cfg.given)
     check_count("n_samples", cfg.n_samples, minimum=2)
     check_count("latency_calls", cfg.latency_calls, minimum=1)
+    if not isinstance(cfg.get("bootstrap"), Mapping):
+        raise TypeError(f"bootstrap must be a mapping of resamples and level (e.g. "
+                        f"bootstrap.resamples=1000), got {cfg.get('bootstrap')!r}")
     check_count("bootstrap.resamples", cfg.bootstrap.resamples, minimum=MIN_RESAMPLES)
     level = cfg.bootstrap.level
     if isinstance(level, bool) or not isinstance(level, int | float) or not 0 < level < 1:
@@ -124,13 +162,7 @@ def score_predictor(predictor: Predictor, flights: list[tuple[np.ndarray, np.nda
     if flights[0][1].shape[1] != predictor.dim:
         raise ValueError(f"the data has D = {flights[0][1].shape[1]} but the model predicts "
                          f"D = {predictor.dim}")
-    n_given = int(cfg.n_given)
-    given = check_counts("given", cfg.given) if cfg.get("given") is not None else \
-        list(range(5, predictor.n_steps, 5))
-    for name, n in [("n_given", n_given), *(("given", n) for n in given)]:
-        if n >= predictor.n_steps:
-            raise ValueError(f"{name}={n} must be smaller than the model's horizon of "
-                             f"{predictor.n_steps} steps")
+    n_given, given = curve_given(cfg, predictor.n_steps)
     longest = max(metrics.usable_lengths(flights, predictor.horizon))
     vs_given = {n: scoring.score_flights(predictor, flights, n, cfg.n_samples, cfg.seed)
                 for n in given if n < longest}
@@ -238,6 +270,7 @@ def _check_scorable(predictor: Predictor, ckpt: str, run_id: str | None, cfg: Di
     """The test flights scored here must be on the model's grid and none of those it trained or
     validated on."""
     test.spec.check_model_grid(predictor.n_steps, predictor.dt, predictor.dim)
+    curve_given(cfg, predictor.n_steps)
     split, ids = test.split, test.ids
     if split is not None:
         check_unseen(run_split(ckpt, run_id, cfg.tracking_uri), split, ids, ("train", "val"),
@@ -302,8 +335,9 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         predictor = load_predictor(ckpt)
         test = _flights(cfg)
         _check_scorable(predictor, ckpt, run_id, cfg, test)
+        out = output_folder(cfg.output_dir)
     result = evaluate_predictor(predictor, test.flights, cfg, test.ids)
-    files = write_outputs({predictor.kind: result}, Path(cfg.output_dir))
+    files = write_outputs({predictor.kind: result}, out)
     if cfg.log_to_mlflow:
         _log_to_mlflow(cfg.tracking_uri, cfg.task_name, run_id, _scalar_metrics(result), files,
                        f"eval-{predictor.kind}", cfg.paths.root_dir)
@@ -318,8 +352,11 @@ def compare(cfg: DictConfig) -> dict[str, dict]:
     with input_errors():  # (a bad setting, data file, results file or checkpoint)
         models = dict(cfg.get("models") or {})
         if cfg.get("experiment_tag"):
-            models.update(_tagged_runs(cfg.tracking_uri, cfg.experiment_tag))
+            tagged = _tagged_runs(cfg.tracking_uri, cfg.experiment_tag)
+            _named_apart(models, tagged, "+models", f"experiment_tag={cfg.experiment_tag}")
+            models.update(tagged)
         saved = dict(cfg.get("results") or {})
+        _named_apart(models, saved, "the models to score", "+results")
         if not models and not saved:
             raise ValueError("nothing to compare: give +models.<name>=<ckpt or run id>, "
                              "experiment_tag=<tag> or +results.<name>=<results.json>")
@@ -345,10 +382,15 @@ def compare(cfg: DictConfig) -> dict[str, dict]:
             ckpt, run_id = resolve_model(ref, cfg.tracking_uri)
             predictors[name] = (ckpt, load_predictor(ckpt))
             _check_scorable(predictors[name][1], ckpt, run_id, cfg, test)
+        if reference:  # (the flights of saved results are known: before anything is scored)
+            ids = {name: r["flights"]["ids"] for name, r in results.items()} | \
+                dict.fromkeys(models, test.ids if test else [])
+            for name, own in ids.items():
+                check_same_flights(own, ids[reference], f"{name}'s and {reference}'s")
+        out = output_folder(cfg.output_dir)
     for name, (ckpt, predictor) in predictors.items():
         log.info("evaluating %s (%s)", name, ckpt)
         results[name] = evaluate_predictor(predictor, test.flights, cfg, test.ids)
-    out = Path(cfg.output_dir)
     files = write_outputs(results, out)
     if reference:
         files.append(out / "ratios.md")
@@ -364,6 +406,15 @@ def compare(cfg: DictConfig) -> dict[str, dict]:
                        "compare-" + "-".join(results), cfg.paths.root_dir)
     log.info("\n%s", markdown_table(results))
     return results
+
+
+def _named_apart(first: dict[str, Any], second: dict[str, Any], first_what: str,
+                 second_what: str) -> None:
+    """One table row a name: a name given twice would have kept only one of the two."""
+    both = sorted(set(first) & set(second))
+    if both:
+        raise ValueError(f"{both} named both by {first_what} and by {second_what}: one table "
+                         f"row a name; give them other names")
 
 
 # what a saved result must hold for the table, the figures and the ratios (`summarise`)
@@ -414,18 +465,20 @@ def cross_validate(cfg: DictConfig) -> dict[str, Any]:
         if data.split_file:
             raise ValueError("data.split_file fixes one test set; cross-validation makes its "
                              "own")
+        folds = check_count("eval.folds", settings.folds, minimum=2)
+        curve_given(settings, data.n_steps)  # (the model's horizon is the data's grid)
         _, ids, _ = load_flights(data.path, **data.read_args)
     out = Path(cfg.paths.output_dir)
     parts, predictor = [], None
-    for i, test_ids in enumerate(scoring.kfold_splits(ids, int(settings.folds), settings.seed)):
+    for i, test_ids in enumerate(scoring.kfold_splits(ids, folds, settings.seed)):
         fold = copy.deepcopy(cfg)
         with open_dict(fold):
             fold.paths.output_dir = str(out / f"fold{i}")
             fold.data.split_file = str(out / f"fold{i}" / "test_flights.json")
-            fold.tags = {**(cfg.get("tags") or {}), "cv_fold": i, "cv_folds": settings.folds}
+            fold.tags = {**(cfg.get("tags") or {}), "cv_fold": i, "cv_folds": folds}
         Path(fold.data.split_file).parent.mkdir(parents=True, exist_ok=True)
         Path(fold.data.split_file).write_text(json.dumps({"test": test_ids}))
-        log.info("fold %d of %d: %d test flights", i + 1, settings.folds, len(test_ids))
+        log.info("fold %d of %d: %d test flights", i + 1, folds, len(test_ids))
         trained = run_training(fold)
         if trained.best_checkpoint is None:
             raise ConfigValueError("cross-validation needs the checkpoint callback "
@@ -435,11 +488,11 @@ def cross_validate(cfg: DictConfig) -> dict[str, Any]:
         parts.append(score_predictor(predictor, test.flights, test.ids, settings))
     name = settings.get("name") or (cfg.get("tags") or {}).get("variant") or predictor.kind
     result = summarise(FlightEvaluation.concat(parts), predictor, settings)
-    result["folds"] = int(settings.folds)
+    result["folds"] = folds
     files = write_outputs({name: result}, out)
     if settings.log_to_mlflow:
         _log_to_mlflow(cfg.paths.mlflow_uri, cfg.task_name, None, _scalar_metrics(result),
-                       files, f"cv{settings.folds}-{name}", cfg.paths.root_dir)
+                       files, f"cv{folds}-{name}", cfg.paths.root_dir)
     log.info("\n%s", markdown_table({name: result}))
     return result
 

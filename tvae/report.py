@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -133,19 +134,25 @@ def ratio_table(results: dict[str, dict], reference: str, level: float, resample
                                "flights; below 1: better than the reference.\n")
 
 
+def check_same_flights(ids: Sequence[str], reference_ids: Sequence[str], what: str = "") -> None:
+    """A paired comparison's two results must be on the same test flights (`what`: whose)."""
+    if sorted(ids) == sorted(reference_ids):
+        return
+    by_index = [all(str(i).isdigit() for i in x) for x in (ids, reference_ids)]
+    hint = (" (one of them names its simulated flights by index only, as results written "
+            "before commit 06360c4 did: evaluate it again)") if by_index[0] != by_index[1] else ""
+    raise ValueError(f"a paired comparison needs results on the same test flights; "
+                     f"{what or 'these'} differ in {len(set(ids) ^ set(reference_ids))} flight "
+                     f"ids{hint}")
+
+
 def _totals_by_id(result: dict, key: str, ids: list[str]) -> scoring.Totals | None:
     """A result's per-flight totals of `key` in the order of `ids` (None if it lacks them);
     an error if the two results were not scored on the same flights."""
     own = result["flights"]
     if key not in own["totals"]:
         return None
-    if sorted(own["ids"]) != sorted(ids):
-        by_index = [all(str(i).isdigit() for i in x) for x in (own["ids"], ids)]
-        hint = (" (one of them names its simulated flights by index only, as results written "
-                "before commit 06360c4 did: evaluate it again)") if by_index[0] != by_index[1] \
-            else ""
-        raise ValueError("a paired comparison needs results on the same test flights; these "
-                         f"differ in {len(set(own['ids']) ^ set(ids))} flight ids{hint}")
+    check_same_flights(own["ids"], ids)
     where = {i: k for k, i in enumerate(own["ids"])}
     order = [where[i] for i in ids]
     t = own["totals"][key]
