@@ -241,6 +241,25 @@ def test_bad_scoring_settings_are_refused_before_any_model_runs(make_cfg, tmp_pa
         evaluate(cfg)  # (before the checkpoint is looked for)
 
 
+def test_looking_up_a_run_in_a_store_that_is_not_there_creates_none(make_cfg, tmp_path):
+    """MLflow makes a store on first contact: a misspelt tracking_uri had been left a new,
+    empty store by a look-up that found nothing."""
+    from tvae.eval import compare
+
+    store = tmp_path / "nope" / "mlflow.db"
+    cfg = make_cfg("run_id=abc", f"tracking_uri=sqlite:///{store}", "log_to_mlflow=false",
+                   config_name="eval")
+    with pytest.raises(ValueError, match=rf"'abc' is neither a checkpoint file nor an MLflow "
+                                         rf"run id: there is no MLflow store at {store}"):
+        evaluate(cfg)
+    cfg = make_cfg("experiment_tag=paper", f"tracking_uri=sqlite:///{store}",
+                   "log_to_mlflow=false", config_name="compare")
+    with pytest.raises(ValueError, match=rf"experiment_tag=paper: there is no MLflow store at "
+                                         rf"{store}"):
+        compare(cfg)
+    assert not (tmp_path / "nope").exists()
+
+
 def test_bootstrap_must_be_a_mapping(make_cfg, tmp_path):
     """bootstrap=5 had ended in "'int' object has no attribute 'resamples'"."""
     cfg = make_cfg("ckpt=/no/such/model.ckpt", *_eval_overrides(tmp_path), "bootstrap=5",
@@ -542,6 +561,9 @@ def test_unknown_model_references_are_clear_errors(make_cfg, tmp_path):
         evaluate(cfg)
     cfg = make_cfg("experiment_tag=nothing-here", *_eval_overrides(tmp_path),
                    config_name="compare")
+    import mlflow
+
+    mlflow.MlflowClient(cfg.tracking_uri).search_experiments()  # a store, with no such run
     with pytest.raises(ValueError, match="no finished run tagged"):
         compare(cfg)
 

@@ -66,6 +66,11 @@ def test_the_listing_names_experiments_with_runs_only():
     (["--store", "sqlite:////no/such/mlruns/mlflow.db"],
      r"no MLflow store at /no/such/mlruns/mlflow.db"),  # (a typo had created an empty one)
     (["--port", "99999"], r"--port must be in 1..65535, got 99999"),  # (uvicorn's traceback)
+    # found by a new user: a misspelt root had been served as a new empty store, a misspelt
+    # key printed 23 frames of Hydra's traceback
+    (["paths.root_dir=/no/such"], r"no MLflow store at /no/such/mlruns/mlflow.db nor its "
+                                  r"folder .*a misspelt paths.root_dir\?"),
+    (["paths.rootdir=/no/such"], r"paths.rootdir=/no/such: Could not override 'paths.rootdir'"),
 ])
 def test_a_bad_store_or_port_is_one_line_before_any_server(args, message, capsys):
     with pytest.raises(SystemExit) as stopped:

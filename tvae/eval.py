@@ -45,7 +45,7 @@ from tvae.report import (
     ratio_table,
     write_outputs,
 )
-from tvae.runs import run_exists
+from tvae.runs import missing_store, run_exists
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +55,9 @@ def resolve_model(ref: str, tracking_uri: str) -> tuple[str, str | None]:
     path = Path(str(ref))
     if path.is_file():
         return str(path), read_checkpoint(path).get("mlflow_run_id")
+    if missing_store(tracking_uri):
+        raise ValueError(f"{ref!r} is neither a checkpoint file nor an MLflow run id: there is "
+                         f"no MLflow store at {missing_store(tracking_uri)} (tracking_uri)")
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=tracking_uri)
@@ -545,6 +548,9 @@ def robustness_table(models: dict[str, str], flights, rows: list[tuple[float, fl
 def _tagged_runs(tracking_uri: str, tag: str) -> dict[str, str]:
     """Newest finished training run per model among the runs tagged experiment=<tag>; the
     trainings of cross-validation folds (tag cv_fold) do not count: each saw other flights."""
+    if missing_store(tracking_uri):
+        raise ValueError(f"experiment_tag={tag}: there is no MLflow store at "
+                         f"{missing_store(tracking_uri)} (tracking_uri)")
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=tracking_uri)

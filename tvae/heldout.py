@@ -43,7 +43,9 @@ def run_split(ckpt: str | Path, run_id: str | None = None, tracking_uri: str | N
     for path in candidates if beside else ():
         if path.is_file():
             return _read(path), str(path)
-    if not (run_id and tracking_uri):
+    from tvae.runs import missing_store  # (imports MLflow)
+
+    if not (run_id and tracking_uri) or missing_store(tracking_uri):
         log.info("%s: no %s of its training run found; its held-out flights are not checked",
                  ckpt, SPLIT_FILE)
         return None

@@ -44,6 +44,17 @@ class StaleRun:
     last_seen: float  # unix time of its last heartbeat (of its start if it sent none, or no number)
 
 
+def missing_store(tracking_uri: str) -> str | None:
+    """The file of a sqlite store that is not there (None for one that is, or another kind of
+    store): MLflow creates the store on first contact, so a look-up in a misspelt place had
+    left a new empty store there."""
+    from tvae.locks import sqlite_file
+
+    database = sqlite_file(tracking_uri)
+    return database if database and database != ":memory:" and \
+        not Path(database).is_file() else None
+
+
 def run_exists(tracking_uri: str, run_id: str) -> bool:
     """Whether the store holds the run, and not in its trash (deleted)."""
     try:
@@ -129,7 +140,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               + (" and marked KILLED" if args.mark else ""), file=sys.stderr)
 
     uri = args.tracking_uri or default_tracking_uri()
-    if uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).is_file():
+    if missing_store(uri):
         print(f"no MLflow store at {uri}: no runs")  # and none created by asking
         return 0
     import sqlalchemy.exc

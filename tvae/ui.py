@@ -28,9 +28,11 @@ from types import FrameType, TracebackType
 from typing import Any
 from urllib.parse import urlencode
 
+from hydra.errors import HydraException
+
 from tvae.config import configured
-from tvae.locks import sqlite_file
 from tvae.run_summary import BEST_OF
+from tvae.runs import missing_store
 
 
 def configured_store(overrides: Sequence[str] = ()) -> str:
@@ -177,6 +179,14 @@ def _stop_on_sigterm(signum: int, frame: FrameType | None) -> None:
     raise KeyboardInterrupt  # unwinds through LeanServer.__exit__ like Ctrl-C
 
 
+def _configured(parser: argparse.ArgumentParser, overrides: Sequence[str]) -> str:
+    """The configured store, or the parser's one-line error for overrides Hydra refuses."""
+    try:
+        return configured_store(overrides)
+    except HydraException as exc:
+        parser.error(f"{' '.join(overrides)}: {str(exc).strip().splitlines()[0]}")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m tvae.ui", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -190,10 +200,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         parser.error("give either --store or config overrides, not both")
     if not 1 <= args.port <= 65535:
         parser.error(f"--port must be in 1..65535, got {args.port}")
-    database = sqlite_file(args.store or "")
-    if database and database != ":memory:" and not Path(database).is_file():  # a typo had
-        parser.error(f"no MLflow store at {database} (--store {args.store})")  # made a new one
-    store = args.store or configured_store(args.overrides)
+    store = args.store or _configured(parser, args.overrides)
+    missing = missing_store(store)  # (MLflow would make a new, empty one there)
+    if missing and (args.store or not Path(missing).parent.is_dir()):
+        parser.error(f"no MLflow store at {missing} "
+                     + (f"(--store {args.store})" if args.store else
+                        f"nor its folder (paths.mlflow_uri {store}): a misspelt paths.root_dir?"))
     signal.signal(signal.SIGTERM, _stop_on_sigterm)
     try:
         with LeanServer(store, args.host, args.port) as server:
