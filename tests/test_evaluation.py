@@ -469,6 +469,32 @@ def test_eval_end_to_end_logs_to_the_models_run(tiny_run, make_cfg, tmp_path):
     assert metrics["eval/error_given30"] == pytest.approx(result["vs_given"]["error"][2])
 
 
+def test_a_calibrated_copy_is_scored_in_a_run_of_its_own(tiny_run, make_cfg, tmp_path):
+    """A tvae-calibrate output carries its training run's id: its scores had gone into that
+    run, after (and in the UI instead of) those of the run's own model."""
+    import mlflow
+
+    from tvae.calibration import calibrate
+
+    uri = f"sqlite:///{tiny_run['root']}/mlruns/mlflow.db"
+    copy = tmp_path / "calibrated.ckpt"
+    calibrate(make_cfg(f"ckpt={tiny_run['ckpt']}", f"out={copy}", "temperature=1.0",
+                       "data.n_train=40", "data.n_test=8", "calibration.repeats=1",
+                       config_name="calibrate"))
+    client = mlflow.MlflowClient(uri)
+    (train_run,) = client.search_runs([client.get_experiment_by_name("train").experiment_id])
+    before = client.get_metric_history(train_run.info.run_id, "eval/error_mean")
+    cfg = make_cfg(f"ckpt={copy}", *_eval_overrides(tmp_path)[:-1], f"tracking_uri={uri}",
+                   "task_name=eval_derived", config_name="eval")
+    result = evaluate(cfg)
+    assert client.get_metric_history(train_run.info.run_id, "eval/error_mean") == before
+    (run,) = client.search_runs([client.get_experiment_by_name("eval_derived").experiment_id])
+    assert run.data.metrics["eval/error_mean"] == pytest.approx(result["error_mean"])
+    assert run.data.tags["model_run_id"] == train_run.info.run_id
+    assert run.data.tags["derived_by"] == "tvae-calibrate"
+    assert run.data.tags["derived_from"] == str(Path(tiny_run["ckpt"]).resolve())
+
+
 def test_a_checkpoint_whose_run_is_in_another_store_logs_to_a_new_run(tiny_run, make_cfg,
                                                                         tmp_path, caplog):
     """A checkpoint copied away from its store had been scored, then failed on MLflow's

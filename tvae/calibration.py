@@ -34,7 +34,7 @@ from omegaconf import DictConfig
 
 from tvae import metrics
 from tvae.anchor import AnchorError
-from tvae.checkpoint import FORMAT_KEY, read_checkpoint
+from tvae.checkpoint import DERIVED, FORMAT_KEY, read_checkpoint
 from tvae.checkpointing import save_atomically
 from tvae.config import CONFIG_DIR, input_errors, instantiate, silence_benign_warnings
 from tvae.forecaster import flight_arrays
@@ -215,10 +215,12 @@ def calibrate_checkpoint(ckpt_path: str | Path, out: str | Path | None, flights:
                          given: Sequence[int] = (10, 30, 50), n_samples: int = 30,
                          seed: int = 0, repeats: int = 8,
                          temperature: float | None = None,
-                         fields: dict[str, Any] | None = None) -> Calibration:
+                         fields: dict[str, Any] | None = None,
+                         derived: bool = False) -> Calibration:
     """Fit τ on `flights` for the TVAE checkpoint at `ckpt_path` with its config `fields`
     replaced (a fitted anchor's) (or take `temperature` as it is) and write the checkpoint
-    with both to `out` (atomically; None: write nothing)."""
+    with both to `out` (atomically; None: write nothing), `derived`: marked as no longer its
+    training run's own (DERIVED: tvae-eval scores it in a run of its own)."""
     ckpt = read_checkpoint(ckpt_path)
     config, state = tvae_parts(ckpt, str(ckpt_path))
     config.update(fields or {})
@@ -229,6 +231,8 @@ def calibrate_checkpoint(ckpt_path: str | Path, out: str | Path | None, flights:
                                  repeats)
     if out is not None:
         ckpt["hyper_parameters"]["config"] = {**config, KEY: result.temperature}
+        if derived:
+            ckpt[DERIVED] = {"by": "tvae-calibrate", "from": str(Path(ckpt_path).resolve())}
         save_atomically(ckpt, out)
     return result
 
@@ -302,7 +306,8 @@ def calibrate(cfg: DictConfig) -> Calibration:
     settings = cfg.calibration
     result = calibrate_checkpoint(ckpt, out, flights["val"], given,
                                   int(settings.n_samples), int(settings.seed),
-                                  int(settings.repeats), cfg.get("temperature"), anchor)
+                                  int(settings.repeats), cfg.get("temperature"), anchor,
+                                  derived=True)
     print(result.describe())
     print(f"written: {out}")
     return result

@@ -19,6 +19,7 @@ from tvae.forecaster import KINDS, forecaster_class
 
 FORMAT_KEY = "tvae_format"
 FORMAT_VERSION = 2  # 2: hyper_parameters = {kind, config, val_given}
+DERIVED = "tvae_derived"  # set where a file was changed after its run: {by, from}
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:

@@ -24,7 +24,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from tvae import metrics, scoring
-from tvae.checkpoint import read_checkpoint
+from tvae.checkpoint import DERIVED, read_checkpoint
 from tvae.config import (
     CONFIG_DIR,
     ConfigValueError,
@@ -302,13 +302,22 @@ def _scalar_metrics(result: dict[str, Any]) -> dict[str, float]:
 
 def _log_to_mlflow(tracking_uri: str, experiment: str, run_id: str | None,
                    values: dict[str, float], files: list[Path], name: str,
-                   root_dir: str) -> None:
+                   root_dir: str, derived: dict[str, str] | None = None) -> None:
     """`values` and `files` into the model's run, or a new run of `experiment` (created with
     its files where training's go, `tvae.config.artifact_location`: MLflow's default is a
-    folder relative to the working directory, outside a sqlite store)."""
+    folder relative to the working directory, outside a sqlite store). A checkpoint changed
+    after its run (`derived`, e.g. by tvae-calibrate) gets a new run too, tagged with the
+    model's run: its scores would have replaced those of the run's own model."""
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=tracking_uri)
+    tags = {}
+    if run_id is not None and derived:
+        log.info("the checkpoint was changed after its run (%s): its results go to a new run "
+                 "of experiment %r", derived.get("by"), experiment)
+        tags = {"model_run_id": run_id, "derived_by": str(derived.get("by")),
+                "derived_from": str(derived.get("from"))}
+        run_id = None
     if run_id is not None and not run_exists(tracking_uri, run_id):  # (a checkpoint copied
         log.warning("the model's MLflow run %s is not in %s (or deleted): the results go to "
                     "a new run of experiment %r", run_id, tracking_uri, experiment)  # away)
@@ -317,7 +326,7 @@ def _log_to_mlflow(tracking_uri: str, experiment: str, run_id: str | None,
         exp = client.get_experiment_by_name(experiment)
         exp_id = exp.experiment_id if exp else client.create_experiment(
             experiment, artifact_location=artifact_location(tracking_uri, root_dir))
-        run_id = client.create_run(exp_id, run_name=name).info.run_id
+        run_id = client.create_run(exp_id, run_name=name, tags=tags).info.run_id
         client.set_terminated(run_id, "FINISHED")
     for k, v in values.items():
         client.log_metric(run_id, k, v)
@@ -343,7 +352,8 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     files = write_outputs({predictor.kind: result}, out)
     if cfg.log_to_mlflow:
         _log_to_mlflow(cfg.tracking_uri, cfg.task_name, run_id, _scalar_metrics(result), files,
-                       f"eval-{predictor.kind}", cfg.paths.root_dir)
+                       f"eval-{predictor.kind}", cfg.paths.root_dir,
+                       read_checkpoint(ckpt).get(DERIVED))
     log.info("\n%s", markdown_table({predictor.kind: result}))
     return result
 
