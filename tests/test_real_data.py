@@ -189,9 +189,12 @@ def test_real_training_saves_the_split_with_the_run(make_cfg, tmp_path):
 
     cfg = make_cfg("data=real", f"data.path={MPI}", "debug=tiny", "test=false",
                    "data.rotation_deg=45", "data.translation=[0.6,0.8,0.0]")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         train(cfg)
+    # the split, written beside the checkpoints first, had made Lightning warn on every fresh
+    # run that the checkpoint folder "exists and is not empty"
+    assert not [w for w in caught if "exists and is not empty" in str(w.message)]
     split = json.loads((tmp_path / "run" / "split.json").read_text())
     assert len(split["test"]) == 32
     import mlflow

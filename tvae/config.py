@@ -138,9 +138,12 @@ class _NoTips(logging.Filter):
 
 def silence_benign_warnings() -> None:
     """Hide what the stack prints on every run though nothing is wrong: Lightning's
-    advertising tip, torch's LeafSpec deprecation raised inside Lightning, and the warning for
-    an IterableDataset with __len__ (ours is split over ranks and workers, so its length holds).
-    Everything else still shows."""
+    advertising tip, torch's LeafSpec deprecation raised inside Lightning, the warning for an
+    IterableDataset with __len__ (ours is split over ranks and workers, so its length holds),
+    and Lightning's for a checkpoint folder that is not empty (tvae-train has moved an earlier
+    run's checkpoints aside by then: what is left is this run's split.json, or the run being
+    resumed). Everything else still shows."""
     logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_NoTips())
     warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)")
     warnings.filterwarnings("ignore", message=r"Your `IterableDataset` has `__len__` defined")
+    warnings.filterwarnings("ignore", message=r"Checkpoint directory .* exists and is not empty")
