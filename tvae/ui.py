@@ -205,7 +205,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     if missing and (args.store or not Path(missing).parent.is_dir()):
         parser.error(f"no MLflow store at {missing} "
                      + (f"(--store {args.store})" if args.store else
-                        f"nor its folder (paths.mlflow_uri {store}): a misspelt paths.root_dir?"))
+                        f"nor its folder (paths.mlflow_uri {store}): nothing trained here "
+                        f"yet, or a misspelt paths.root_dir?"))
     signal.signal(signal.SIGTERM, _stop_on_sigterm)
     try:
         with LeanServer(store, args.host, args.port) as server:
