@@ -22,6 +22,8 @@ import hydra
 from hydra.errors import CompactHydraException, InstantiationException
 from omegaconf import DictConfig, OmegaConf
 
+from tvae.locks import sqlite_file
+
 _PACKAGE = Path(__file__).resolve().parent
 
 
@@ -62,8 +64,6 @@ def artifact_location(tracking_uri: str, root_dir: str) -> str | None:
     place, for a tracking server (a local folder would leave each machine's files on that
     machine) or a folder store; else root_dir/mlruns/artifacts (MLflow's default for a
     database store is a folder relative to the working directory)."""
-    from tvae.locks import sqlite_file
-
     scheme = tracking_uri.partition(":")[0].lower() if "://" in tracking_uri else ""
     database = sqlite_file(tracking_uri)
     if database and database != ":memory:":

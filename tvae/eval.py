@@ -35,8 +35,9 @@ from tvae.config import (
 )
 from tvae.forecaster import DataSpec, TooFewObservationsError, flight_arrays
 from tvae.heldout import SeenFlightsError, check_unseen, run_split
+from tvae.locks import missing_store
 from tvae.predictor import Predictor, load_predictor
-from tvae.query import check_count, check_counts
+from tvae.query import MAX_SEED, check_count, check_counts
 from tvae.report import (
     END_STEPS,
     check_same_flights,
@@ -45,7 +46,7 @@ from tvae.report import (
     ratio_table,
     write_outputs,
 )
-from tvae.runs import missing_store, run_exists
+from tvae.runs import run_exists
 
 log = logging.getLogger(__name__)
 
@@ -55,9 +56,9 @@ def resolve_model(ref: str, tracking_uri: str) -> tuple[str, str | None]:
     path = Path(str(ref))
     if path.is_file():
         return str(path), read_checkpoint(path).get("mlflow_run_id")
-    if missing_store(tracking_uri):
+    if missing := missing_store(tracking_uri):
         raise ValueError(f"{ref!r} is neither a checkpoint file nor an MLflow run id: there is "
-                         f"no MLflow store at {missing_store(tracking_uri)} (tracking_uri)")
+                         f"no MLflow store at {missing} (tracking_uri)")
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=tracking_uri)
@@ -154,7 +155,7 @@ def check_settings(cfg: DictConfig) -> None:
     level = cfg.bootstrap.level
     if isinstance(level, bool) or not isinstance(level, int | float) or not 0 < level < 1:
         raise ValueError(f"bootstrap.level must be a number in (0, 1), got {level!r}")
-    check_count("seed", cfg.seed, minimum=0, maximum=2**64 - 1)  # (scores are reproducible)
+    check_count("seed", cfg.seed, minimum=0, maximum=MAX_SEED)  # (not None: scoring is seeded)
 
 
 def score_predictor(predictor: Predictor, flights: list[tuple[np.ndarray, np.ndarray]],
@@ -558,9 +559,9 @@ def robustness_table(models: dict[str, str], flights, rows: list[tuple[float, fl
 def _tagged_runs(tracking_uri: str, tag: str) -> dict[str, str]:
     """Newest finished training run per model among the runs tagged experiment=<tag>; the
     trainings of cross-validation folds (tag cv_fold) do not count: each saw other flights."""
-    if missing_store(tracking_uri):
-        raise ValueError(f"experiment_tag={tag}: there is no MLflow store at "
-                         f"{missing_store(tracking_uri)} (tracking_uri)")
+    if missing := missing_store(tracking_uri):
+        raise ValueError(f"experiment_tag={tag}: there is no MLflow store at {missing} "
+                         f"(tracking_uri)")
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=tracking_uri)

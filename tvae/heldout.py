@@ -13,6 +13,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from tvae.locks import missing_store
+
 log = logging.getLogger(__name__)
 SPLIT_FILE = "split.json"  # in the run folder, in its checkpoints/, and in the MLflow run
 PRETRAINED = "pretrained"  # a fine-tuning run's split: that of the model it started from
@@ -43,8 +45,6 @@ def run_split(ckpt: str | Path, run_id: str | None = None, tracking_uri: str | N
     for path in candidates if beside else ():
         if path.is_file():
             return _read(path), str(path)
-    from tvae.runs import missing_store  # (imports MLflow)
-
     if not (run_id and tracking_uri) or missing_store(tracking_uri):
         log.info("%s: no %s of its training run found; its held-out flights are not checked",
                  ckpt, SPLIT_FILE)

@@ -1,4 +1,5 @@
-"""A file lock for first use of a local sqlite store by several processes at once."""
+"""Local sqlite stores: the file a URL names, whether it is there, and a file lock for their
+first use by several processes at once. (No MLflow or Optuna here: light to import.)"""
 
 from __future__ import annotations
 
@@ -16,6 +17,15 @@ def sqlite_file(url: str) -> str | None:
     if not url.startswith("sqlite:///"):
         return None
     return unquote(url.removeprefix("sqlite:///").partition("?")[0])
+
+
+def missing_store(tracking_uri: str) -> str | None:
+    """The file of a sqlite store that is not there (None for one that is, or another kind of
+    store): MLflow creates the store on first contact, so a look-up in a misspelt place had
+    left a new empty store there."""
+    database = sqlite_file(tracking_uri)
+    return database if database and database != ":memory:" and \
+        not Path(database).is_file() else None
 
 
 @contextmanager

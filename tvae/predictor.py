@@ -30,7 +30,7 @@ import torch
 from tvae.checkpoint import FORMAT_KEY, read_checkpoint
 from tvae.forecast import Forecast
 from tvae.forecaster import build_forecaster
-from tvae.query import GridQuery, QueryChecker, check_count, check_seed
+from tvae.query import MAX_SEED, GridQuery, QueryChecker, check_count, check_seed
 from tvae.streams import batch_normal, torch_stream
 
 if TYPE_CHECKING:
@@ -234,7 +234,7 @@ def _batch_seed(seed: Any, batch: int) -> int | tuple[int, ...] | None:
     """predict_batch's `seed`, checked: None, one seed, or one per trajectory."""
     if np.ndim(seed) == 0:  # (None too)
         return check_seed(seed)
-    seeds = tuple(check_count(f"seed[{i}]", s, 0, 2**64 - 1) for i, s in enumerate(seed))
+    seeds = tuple(check_count(f"seed[{i}]", s, 0, MAX_SEED) for i, s in enumerate(seed))
     if len(seeds) != batch:
         raise ValueError(f"seed has {len(seeds)} entries for {batch} trajectories: give one "
                          f"seed, or one per trajectory")

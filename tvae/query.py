@@ -229,6 +229,9 @@ def check_counts(name: str, value: Any, minimum: int = 1) -> list[int]:
     return sorted({check_count(f"every entry of {name}", n, minimum) for n in value})
 
 
+MAX_SEED = 2**64 - 1  # the largest seed torch's and numpy's generators take
+
+
 def check_seed(seed: Any) -> int | None:
-    """A seed for torch's and numpy's generators: an integer in [0, 2**64 - 1]."""
-    return None if seed is None else check_count("seed", seed, minimum=0, maximum=2**64 - 1)
+    """A seed for torch's and numpy's generators: an integer in [0, MAX_SEED], or None."""
+    return None if seed is None else check_count("seed", seed, minimum=0, maximum=MAX_SEED)

@@ -22,13 +22,13 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
 
 from tvae.config import configured
+from tvae.locks import missing_store
 
 log = logging.getLogger(__name__)
 HEARTBEAT_TAG = "heartbeat"  # unix time (s) at which the run's process was last alive
@@ -42,17 +42,6 @@ class StaleRun:
     experiment: str
     name: str
     last_seen: float  # unix time of its last heartbeat (of its start if it sent none, or no number)
-
-
-def missing_store(tracking_uri: str) -> str | None:
-    """The file of a sqlite store that is not there (None for one that is, or another kind of
-    store): MLflow creates the store on first contact, so a look-up in a misspelt place had
-    left a new empty store there."""
-    from tvae.locks import sqlite_file
-
-    database = sqlite_file(tracking_uri)
-    return database if database and database != ":memory:" and \
-        not Path(database).is_file() else None
 
 
 def run_exists(tracking_uri: str, run_id: str) -> bool:

@@ -35,7 +35,7 @@ from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
 
 from tvae.config import configured
-from tvae.locks import sqlite_creation_lock, sqlite_file
+from tvae.locks import missing_store, sqlite_creation_lock, sqlite_file
 
 log = logging.getLogger(__name__)
 SCHEMA_ATTEMPTS = 5  # workers starting together on a new database server
@@ -362,8 +362,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--storage", default=None, help="default: paths.optuna_storage")
     args = parser.parse_args(argv)
     storage = args.storage or default_storage()
-    database = sqlite_file(storage)
-    if database not in (None, "", ":memory:") and not Path(database).is_file():
+    if database := missing_store(storage):
         parser.error(f"no study database at {database} (storage {storage!r})")  # (reading
     try:  # must not create one; nor take a lock: an existing study's schema exists)
         check_storage(storage, shared=False)

@@ -31,8 +31,8 @@ from urllib.parse import urlencode
 from hydra.errors import HydraException
 
 from tvae.config import configured
+from tvae.locks import missing_store
 from tvae.run_summary import BEST_OF
-from tvae.runs import missing_store
 
 
 def configured_store(overrides: Sequence[str] = ()) -> str:
